@@ -1,0 +1,42 @@
+"""`lerobot-wcm`: the plugin's command line. Each subcommand imports its module only when run,
+so `lerobot-wcm --help` starts in well under a second."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> (module with a `main(argv)`, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("lerobot_wcm.demo", "CPU demo: generate data, label returns, train and evaluate critics"),
+    "make-dataset": ("lerobot_wcm.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy)"),
+    "label-returns": ("lerobot_wcm.label_returns", "write a dataset copy with per-frame returns"),
+    "eval-critic": ("lerobot_wcm.eval_critic", "value curves, AUROC and videos of a trained critic"),
+}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: lerobot-wcm <command> [--flag=value ...]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `lerobot-wcm <command> --help` for a command's flags."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"lerobot-wcm: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        raise SystemExit(2)
+    from lerobot.utils.utils import init_logging
+
+    init_logging()
+    importlib.import_module(COMMANDS[name][0]).main(rest)
+
+
+if __name__ == "__main__":
+    main()

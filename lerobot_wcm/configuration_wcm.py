@@ -1,0 +1,175 @@
+"""Configuration of the World Critic Model, registered as the LeRobot reward-model type `wcm`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode
+from lerobot.configs.rewards import RewardModelConfig
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+
+from lerobot_wcm.compat import keep_wcm_columns
+from lerobot_wcm.returns import ReturnDefinition
+
+# Every path that can build a WCM critic or its processors imports this module first.
+keep_wcm_columns()
+
+VISION_ENCODERS = ("cnn", "vit", "hf")
+SIGREG_TARGETS = ("z", "h")
+
+
+@RewardModelConfig.register_subclass("wcm")
+@dataclass
+class WCMConfig(RewardModelConfig):
+    """World Critic Model: a value function over the last K observations and the instruction,
+    trained jointly with an action-conditioned next-latent predictor.
+
+    Ablations are configurations: `n_obs_steps=1, lambda_pred=0` is a single-frame critic and
+    `lambda_pred=0` alone is the history transformer without world prediction.
+    """
+
+    # --- History ---
+    # K: frames the critic reads (o_{t-K+1..t}). The paper found 3 best (second-order dynamics).
+    n_obs_steps: int = 3
+
+    # --- Observation encoder (each frame on its own -> z in R^dim_model) ---
+    # "cnn" or "vit": small encoders trained from scratch (fast on a CPU); "hf": any Hugging Face
+    # vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained.
+    vision_encoder: str = "cnn"
+    # Hub id or local path of the tower, for vision_encoder="hf".
+    vision_pretrained_name: str | None = None
+    freeze_vision_encoder: bool = False
+    # Images are resized to this square size before encoding (None keeps the dataset's size;
+    # "hf" towers always use their own image size).
+    image_size: int | None = None
+    # Camera keys to read; None means every visual feature of the dataset.
+    image_features: list[str] | None = None
+    # Add `observation.state` (projected) to the frame latent when the dataset has it.
+    use_state: bool = True
+    cnn_channels: tuple[int, ...] = (32, 64, 128, 128)
+    vit_patch_size: int = 8
+    vit_n_layers: int = 2
+
+    # --- Language ---
+    # A CLIP text encoder (frozen; frames cross-attend to its token features through a learned
+    # adapter). None uses a learned embedding per task string instead, which is the honest
+    # choice offline or with a fixed task set.
+    text_encoder: str | None = "openai/clip-vit-base-patch32"
+    text_max_length: int = 32
+    # Task strings seen in training (filled from the dataset); the task-embedding table's rows.
+    tasks: list[str] = field(default_factory=list)
+
+    # --- Trunk and heads ---
+    dim_model: int = 128
+    n_heads: int = 4
+    n_layers: int = 2
+    dim_feedforward: int = 512
+    dropout: float = 0.0
+    value_hidden_dim: int = 256
+    action_hidden_dim: int = 128
+    world_n_blocks: int = 2
+    # Start the FiLM gates mostly closed, so the world head begins at "next = current".
+    world_gate_bias_init: float = -2.0
+
+    # --- Losses: L = L_value + lambda_pred * L_pred + eta_sigreg * L_SIGReg ---
+    lambda_pred: float = 0.4
+    eta_sigreg: float = 0.01
+    # Where SIGReg acts: "z" (frame latents, as in the paper) or "h" (trunk outputs, as in the
+    # official code).
+    sigreg_on: str = "z"
+    sigreg_num_directions: int = 1024
+    sigreg_num_knots: int = 17
+    sigreg_t_max: float = 3.0
+
+    # --- Return definition: copied from the labelled dataset (meta/wcm_returns.json) when a
+    # critic is created, so every checkpoint can map its values back to raw returns. ---
+    return_definition: ReturnDefinition | None = None
+    # The dataset the critic was trained on (for its model card).
+    dataset_repo_id: str | None = None
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    # --- Training presets ---
+    optimizer_lr: float = 3e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 100
+    scheduler_decay_steps: int = 100_000
+    scheduler_decay_lr: float = 3e-5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps (K) must be >= 1, got {self.n_obs_steps}")
+        if self.vision_encoder not in VISION_ENCODERS:
+            raise ValueError(f"vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
+        if self.vision_encoder == "hf" and not self.vision_pretrained_name:
+            raise ValueError("vision_encoder='hf' needs --reward_model.vision_pretrained_name=<hub id or path>")
+        if self.sigreg_on not in SIGREG_TARGETS:
+            raise ValueError(f"sigreg_on must be one of {SIGREG_TARGETS}, got {self.sigreg_on!r}")
+        if self.dim_model % self.n_heads:
+            raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")
+        if self.lambda_pred < 0 or self.eta_sigreg < 0:
+            raise ValueError("lambda_pred and eta_sigreg must be >= 0")
+
+    # Delta indices: K frames of history plus the next frame (the world head's target), and the
+    # actions a_{t-K+1..t}. LeRobot pads across episode boundaries and marks it in *_is_pad.
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 2))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    @property
+    def camera_keys(self) -> list[str]:
+        if self.image_features is not None:
+            return list(self.image_features)
+        return [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL]
+
+    @property
+    def state_key(self) -> str | None:
+        key = "observation.state"
+        return key if self.use_state and key in self.input_features else None
+
+    @property
+    def action_dim(self) -> int:
+        return self.input_features["action"].shape[0]
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    def validate_features(self) -> None:
+        if not self.camera_keys and self.state_key is None:
+            raise ValueError("WCM needs at least one camera (observation.images.*) or observation.state.")
+        missing = [k for k in self.camera_keys if k not in self.input_features]
+        if missing:
+            raise ValueError(
+                f"Camera keys {missing} are not in the dataset's features {sorted(self.input_features)}. "
+                "Fix --reward_model.image_features."
+            )
+        if "action" not in self.input_features:
+            raise ValueError("WCM's world head needs an `action` feature in the dataset.")

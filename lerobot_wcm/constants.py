@@ -1,0 +1,21 @@
+"""Column names and codes shared by the generators, the labellers and the evaluation."""
+
+# Per-frame success flag written by the generators (and by LeRobot's own recorders).
+SUCCESS_KEY = "next.success"
+# Columns that `label-returns` looks for when `--success_column` is not given, in order.
+SUCCESS_CANDIDATES = ("next.success", "is_success", "success", "episode_success")
+
+# Columns written by `label-returns`.
+RETURN_KEY = "return"
+RETURN_RAW_KEY = "return_raw"
+REWARD_KEY = "reward"
+EPISODE_SUCCESS_KEY = "episode_success"
+# The return definition and its normalisation constants, stored next to info.json.
+RETURNS_META_FILE = "meta/wcm_returns.json"
+
+# Per-frame episode kind (an index into EPISODE_KINDS) and reset id, written by the generators.
+# Episodes that share a reset id start from the same reset state (a stall and its paired success)
+# and must land in the same train/val split.
+EPISODE_KIND_KEY = "episode_kind"
+RESET_ID_KEY = "reset_id"
+EPISODE_KINDS = ("success", "near_success", "random", "stall")

@@ -1,0 +1,74 @@
+"""Opening LeRobot datasets and writing new copies of them atomically.
+
+Every tool that writes a dataset goes through `atomic_output_dir`, so that a crash leaves no
+half-written output and the input is never touched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+
+@dataclass
+class DatasetSource:
+    """The `--dataset.*` flags of the lerobot-wcm tools (the same names as lerobot-train's)."""
+
+    # Hub repo id of the dataset (also its name when read from --dataset.root).
+    repo_id: str
+    # Local dataset root; None reads $HF_LEROBOT_HOME/repo_id or downloads from the Hub.
+    root: str | None = None
+    revision: str | None = None
+
+
+def check_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Path:
+    """Refuse an output path that exists or overlaps an input; return it resolved."""
+    output_dir = Path(output_dir).expanduser().resolve()
+    if output_dir.exists():
+        raise FileExistsError(
+            f"Output directory {output_dir} already exists. Choose a new --output_dir: "
+            "tools never overwrite a dataset."
+        )
+    for src in inputs:
+        src = Path(src).expanduser().resolve()
+        if output_dir.is_relative_to(src) or src.is_relative_to(output_dir):
+            raise ValueError(
+                f"Output directory {output_dir} overlaps the input dataset at {src}. "
+                "Write the new copy somewhere outside the input."
+            )
+    return output_dir
+
+
+@contextlib.contextmanager
+def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Path]:
+    """Yield a fresh temporary directory that becomes `output_dir` only if the block succeeds.
+
+    The temporary directory is a sibling of `output_dir` (same filesystem), so the final
+    `os.replace` is atomic. On any error it is removed and `output_dir` never appears.
+    """
+    output_dir = check_output_dir(output_dir, inputs)
+    output_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
+    # LeRobot's writers want to create the dataset root themselves.
+    work = staging / output_dir.name
+    try:
+        yield work
+        os.replace(work, output_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def open_dataset(source: DatasetSource, **kwargs) -> LeRobotDataset:
+    """Open a LeRobotDataset from a local root or the Hub (same code path as lerobot-train)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(source.repo_id, root=source.root, revision=source.revision, **kwargs)

@@ -1,0 +1,185 @@
+"""Pure metric functions for evaluating a critic on whole episodes (numpy only).
+
+All values live in the normalised return space ([-1, 1]), so no normalisation constants are needed.
+Success-vs-failure AUROCs compare episodes at the same *absolute* step (DESIGN.md §5): successful
+episodes are shorter, so comparing at fractions of each episode's own length is confounded.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+# Quantiles of the median successful length at which the matched-step AUROC is reported.
+AUROC_QUANTILES = {"auroc_25": 0.25, "auroc_50": 0.5, "auroc_75": 0.75}
+
+
+@dataclass
+class EpisodeValues:
+    """Predicted values and target returns of one episode."""
+
+    episode_index: int
+    values: np.ndarray  # predicted V_t, shape [T], normalised return space ([-1, 1])
+    returns: np.ndarray  # target G_t, shape [T], same space
+    success: bool
+    kind: str | None = None  # one of EPISODE_KINDS, or None when unknown
+
+    def __post_init__(self) -> None:
+        self.values = np.asarray(self.values, dtype=np.float64).reshape(-1)
+        self.returns = np.asarray(self.returns, dtype=np.float64).reshape(-1)
+        if self.values.shape != self.returns.shape:
+            raise ValueError(
+                f"episode {self.episode_index}: values {self.values.shape} != returns {self.returns.shape}"
+            )
+        if len(self.values) == 0:
+            raise ValueError(f"episode {self.episode_index} is empty")
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+
+def rankdata(x: np.ndarray) -> np.ndarray:
+    """1-based ranks with ties given their average rank (like scipy.stats.rankdata)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    order = np.argsort(x, kind="mergesort")
+    sorted_x = x[order]
+    # Boundaries of runs of equal values in the sorted array.
+    starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
+    ends = np.r_[starts[1:], len(x)]
+    avg = (starts + ends + 1) / 2.0  # mean of ranks starts+1 .. ends
+    ranks = np.empty(len(x), dtype=np.float64)
+    ranks[order] = np.repeat(avg, ends - starts)
+    return ranks
+
+
+def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson correlation; NaN when either input is constant or has fewer than 2 points."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    if len(x) < 2:
+        return math.nan
+    dx, dy = x - x.mean(), y - y.mean()
+    denom = math.sqrt(float(dx @ dx) * float(dy @ dy))
+    if denom == 0.0:
+        return math.nan
+    return float(np.clip((dx @ dy) / denom, -1.0, 1.0))
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman rank correlation (Pearson on average ranks); NaN for constant inputs."""
+    return pearson(rankdata(x), rankdata(y))
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Probability that a positive scores above a negative (ties count 1/2): Mann-Whitney U.
+
+    NaN when one class is missing.
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    labels = np.asarray(labels, dtype=bool).reshape(-1)
+    n_pos = int(labels.sum())
+    n_neg = len(labels) - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    ranks = rankdata(scores)
+    u = ranks[labels].sum() - n_pos * (n_pos + 1) / 2.0
+    return float(u / (n_pos * n_neg))
+
+
+def matched_step_auroc(episodes: list[EpisodeValues], step: int) -> float:
+    """Success-vs-failure AUROC of V_step over the episodes still running at `step` (length > step)."""
+    running = [ep for ep in episodes if len(ep) > step]
+    scores = [ep.values[step] for ep in running]
+    labels = [ep.success for ep in running]
+    return auroc(np.array(scores), np.array(labels, dtype=bool))
+
+
+def _median_success_length(episodes: list[EpisodeValues]) -> float:
+    lengths = [len(ep) for ep in episodes if ep.success]
+    return float(np.median(lengths)) if lengths else math.nan
+
+
+def _matched_auroc_at_quantile(episodes: list[EpisodeValues], q: float) -> float:
+    median_len = _median_success_length(episodes)
+    if math.isnan(median_len):
+        return math.nan
+    return matched_step_auroc(episodes, round(q * median_len))
+
+
+def _nanmean(xs: list[float]) -> float:
+    xs = [x for x in xs if not math.isnan(x)]
+    return float(np.mean(xs)) if xs else math.nan
+
+
+def critic_metrics(episodes: list[EpisodeValues], gamma: float = 1.0) -> dict[str, Any]:
+    """All critic-quality metrics for a set of episodes (see module docstring and DESIGN.md §5)."""
+    if not episodes:
+        raise ValueError("critic_metrics needs at least one episode")
+    v_all = np.concatenate([ep.values for ep in episodes])
+    g_all = np.concatenate([ep.returns for ep in episodes])
+    err = v_all - g_all
+
+    out: dict[str, Any] = {
+        "mse": float(np.mean(err**2)),
+        "mae": float(np.mean(np.abs(err))),
+        "pearson": pearson(v_all, g_all),
+        "spearman": spearman(v_all, g_all),
+        # Within-episode correlations; constant episodes give NaN and are skipped.
+        "per_episode": {
+            "pearson": _nanmean([pearson(ep.values, ep.returns) for ep in episodes]),
+            "spearman": _nanmean([spearman(ep.values, ep.returns) for ep in episodes]),
+        },
+    }
+
+    for key, q in AUROC_QUANTILES.items():
+        out[key] = _matched_auroc_at_quantile(episodes, q)
+    out["auroc_last"] = auroc(
+        np.array([ep.values[-1] for ep in episodes]), np.array([ep.success for ep in episodes], dtype=bool)
+    )
+
+    # One matched-step AUROC per failure kind: all successes vs the failures of that kind.
+    successes = [ep for ep in episodes if ep.success]
+    failures = [ep for ep in episodes if not ep.success]
+    failure_kinds = sorted({ep.kind for ep in failures if ep.kind not in (None, "success")})
+    out["auroc_by_kind"] = {
+        kind: _matched_auroc_at_quantile(successes + [ep for ep in failures if ep.kind == kind], 0.5)
+        for kind in failure_kinds
+    }
+
+    # A good critic's value should rise along a successful episode. The small tolerance keeps
+    # float noise on flat stretches from counting as a decrease.
+    mono_eps = [ep for ep in successes if len(ep) >= 2]
+    out["monotonicity"] = {
+        "frac_nondecreasing": _nanmean([float(np.mean(np.diff(ep.values) >= -1e-9)) for ep in mono_eps]),
+        "spearman_time": _nanmean([spearman(ep.values, np.arange(len(ep))) for ep in mono_eps]),
+    }
+
+    # TD error with the reward implied by the returns, r_t = G_t - gamma * G_{t+1}:
+    # V_t - (r_t + gamma V_{t+1}) = (V_t - G_t) - gamma (V_{t+1} - G_{t+1}).
+    td = [
+        np.abs((ep.values[:-1] - ep.returns[:-1]) - gamma * (ep.values[1:] - ep.returns[1:]))
+        for ep in episodes
+        if len(ep) >= 2
+    ]
+    out["td_error"] = float(np.mean(np.concatenate(td))) if td else math.nan
+    return out
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Recursively convert numpy types to Python ones, and NaN/inf to None, so json.dumps is strict-safe."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj

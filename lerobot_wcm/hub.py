@@ -1,0 +1,104 @@
+"""Model cards and Hub uploads for WCM critics.
+
+The card is rendered from `hub_cards/wcm_critic.md` (shipped inside the package as
+`lerobot_wcm.hub_cards`) with YAML metadata that the Hub indexes: library, tags, dataset, and the
+critic's K, λ, η, encoder and return definition.
+"""
+
+from __future__ import annotations
+
+import logging
+from importlib.resources import files
+from pathlib import Path
+from tempfile import TemporaryDirectory
+from typing import TYPE_CHECKING, Any
+
+from huggingface_hub import HfApi, ModelCard, ModelCardData
+
+if TYPE_CHECKING:
+    from lerobot_wcm.configuration_wcm import WCMConfig
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+
+CARD_TEMPLATE = "wcm_critic.md"
+
+
+def _encoder_name(config: WCMConfig) -> str:
+    if config.vision_encoder == "hf":
+        frozen = "frozen" if config.freeze_vision_encoder else "trained"
+        return f"{config.vision_pretrained_name} ({frozen})"
+    return f"{config.vision_encoder} (from scratch)"
+
+
+def render_model_card(
+    config: WCMConfig, dataset_repo_id: str | None = None, repo_id: str | None = None
+) -> ModelCard:
+    rd = config.return_definition
+    return_meta: dict[str, Any] = {}
+    table = "_No return definition: this critic was not trained on a labelled dataset._"
+    if rd is not None:
+        return_meta = {"gamma": rd.gamma, "normalization": rd.normalization, "c_fail": rd.c_fail}
+        rows = [f"| {t} | {rd.c_fail[t]:g} | {rd.raw_min[t]:g} | {rd.raw_max[t]:g} |" for t in rd.tasks]
+        table = "| task | C_fail | raw min | raw max |\n|---|---|---|---|\n" + "\n".join(rows)
+    card_data = ModelCardData(
+        license=config.license or "apache-2.0",
+        library_name="lerobot",
+        pipeline_tag="robotics",
+        tags=sorted({"robotics", "lerobot", "reward-model", "value-function", "wcm", *(config.tags or [])}),
+        datasets=[dataset_repo_id] if dataset_repo_id else None,
+        model_name="wcm",
+        wcm={
+            "n_obs_steps": config.n_obs_steps,
+            "lambda_pred": config.lambda_pred,
+            "eta_sigreg": config.eta_sigreg,
+            "sigreg_on": config.sigreg_on,
+            "encoder": _encoder_name(config),
+            "text_encoder": config.text_encoder or "per-task embedding",
+            "return_definition": return_meta,
+        },
+    )
+    template = files("lerobot_wcm.hub_cards").joinpath(CARD_TEMPLATE).read_text(encoding="utf-8")
+    card = ModelCard.from_template(
+        card_data,
+        template_str=template,
+        repo_id=repo_id,
+        dataset_repo_id=dataset_repo_id,
+        n_obs_steps=config.n_obs_steps,
+        encoder=_encoder_name(config),
+        language=f"{config.text_encoder} (frozen) + adapter, cross-attention"
+        if config.text_encoder
+        else f"learned per-task embedding ({len(config.tasks)} tasks)",
+        cameras=", ".join(config.camera_keys) or "none",
+        state="observation.state" if config.state_key else "no",
+        dim_model=config.dim_model,
+        n_layers=config.n_layers,
+        n_heads=config.n_heads,
+        lambda_pred=config.lambda_pred,
+        eta_sigreg=config.eta_sigreg,
+        sigreg_on=config.sigreg_on,
+        normalization=rd.normalization if rd else "n/a",
+        gamma=rd.gamma if rd else "n/a",
+        return_table=table,
+    )
+    return card
+
+
+def push_critic(critic: WCMRewardModel, repo_id: str | None, train_cfg: Any = None, private: bool | None = None) -> str:
+    """Upload a critic (weights, config, card, and the train config if given) in one commit."""
+    if not repo_id:
+        raise ValueError("No repo_id to push to: pass --reward_model.repo_id=<user/name>.")
+    api = HfApi()
+    repo_id = api.create_repo(repo_id=repo_id, private=critic.config.private if private is None else private, exist_ok=True).repo_id
+    with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
+        folder = Path(tmp) / "critic"
+        critic.save_pretrained(folder)  # weights, config and README.md (see WCMRewardModel._save_pretrained)
+        if train_cfg is not None:
+            train_cfg.save_pretrained(folder)
+        info = api.upload_folder(
+            repo_id=repo_id,
+            repo_type="model",
+            folder_path=folder,
+            commit_message="Upload WCM critic: weights, config and model card",
+            allow_patterns=["*.safetensors", "*.json", "*.yaml", "*.md"],
+        )
+    logging.info("Critic pushed to %s", info.repo_url.url)
+    return info.repo_url.url

@@ -1,0 +1,173 @@
+"""`lerobot-wcm label-returns`: write a copy of a LeRobotDataset with per-frame returns.
+
+    lerobot-wcm label-returns --dataset.repo_id=user/data [--dataset.root=PATH] \
+        [--success_labels=labels.json | --success_column=next.success] \
+        [--c_fail=300] [--gamma=1.0] [--normalization=global|task] \
+        --output_dir=PATH [--output_repo_id=user/data_returns]
+
+New columns: `return` (normalised to [-1, 1]), `return_raw`, `reward`, `episode_success`. The
+definition and its constants go to meta/wcm_returns.json. The input is never modified; the copy is
+written to a temporary sibling and renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_wcm.constants import (
+    EPISODE_SUCCESS_KEY,
+    RETURN_KEY,
+    RETURN_RAW_KEY,
+    RETURNS_META_FILE,
+    REWARD_KEY,
+    SUCCESS_CANDIDATES,
+)
+from lerobot_wcm.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
+from lerobot_wcm.returns import ReturnDefinition, compute_returns
+
+logger = logging.getLogger(__name__)
+NEW_COLUMNS = (RETURN_KEY, RETURN_RAW_KEY, REWARD_KEY, EPISODE_SUCCESS_KEY)
+
+
+@dataclass
+class LabelReturnsConfig:
+    dataset: DatasetSource
+    # Where the labelled copy is written (must not exist).
+    output_dir: Path
+    # repo_id of the copy; defaults to "<repo_id>_returns".
+    output_repo_id: str | None = None
+    # JSON file {episode_index: true|false}; overrides any success column.
+    success_labels: Path | None = None
+    # Per-frame success column (an episode succeeded if any of its frames is true). When neither
+    # this nor success_labels is given, the usual names are tried: next.success, is_success, ...
+    success_column: str | None = None
+    # Failure penalty C_fail; None uses the longest episode of each task.
+    c_fail: float | None = None
+    gamma: float = 1.0
+    # "global": one min-max over the dataset; "task": one per task.
+    normalization: str = "global"
+
+
+def labels_from_json(path: Path, episodes: list[int]) -> dict[int, bool]:
+    raw = json.loads(Path(path).read_text())
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path} must hold a JSON object {{episode_index: true|false}}.")
+    labels: dict[int, bool] = {}
+    for key, value in raw.items():
+        if not isinstance(value, bool):
+            raise ValueError(f"{path}: label of episode {key} is {value!r}; labels must be true or false.")
+        labels[int(key)] = value
+    unknown = sorted(set(labels) - set(episodes))
+    if unknown:
+        raise ValueError(
+            f"{path} labels episodes {unknown[:10]} that do not exist (the dataset has episodes "
+            f"{min(episodes)}..{max(episodes)}). Fix the label file."
+        )
+    return labels
+
+
+def labels_from_column(column: str, episode_index: np.ndarray, flags: np.ndarray) -> dict[int, bool]:
+    labels: dict[int, bool] = {}
+    for ep in np.unique(episode_index):
+        values = flags[episode_index == ep].astype(np.float64).reshape(-1)
+        if np.isnan(values).all():
+            continue
+        labels[int(ep)] = bool(np.nan_to_num(values).any())
+    return labels
+
+
+def resolve_success_labels(cfg: LabelReturnsConfig, features: dict, hf_dataset, episodes: list[int]) -> tuple[dict[int, bool], str]:
+    """Per-episode success and a description of where it came from; a missing label is an error."""
+    if cfg.success_labels is not None:
+        labels, source = labels_from_json(cfg.success_labels, episodes), f"file:{cfg.success_labels}"
+    else:
+        column = cfg.success_column or next((c for c in SUCCESS_CANDIDATES if c in features), None)
+        if column is None:
+            raise ValueError(
+                "No success labels: the dataset has none of the columns "
+                f"{list(SUCCESS_CANDIDATES)}. Pass --success_labels=FILE.json ({{episode_index: true|false}}) "
+                "or --success_column=NAME."
+            )
+        if column not in features:
+            raise ValueError(f"--success_column={column} is not a feature of the dataset ({sorted(features)}).")
+        flags = np.asarray(hf_dataset.with_format("numpy")[column], dtype=np.float64)
+        ep_index = np.asarray(hf_dataset.with_format("numpy")["episode_index"]).reshape(-1)
+        labels, source = labels_from_column(column, ep_index, flags), f"column:{column}"
+    missing = sorted(set(episodes) - set(labels))
+    if missing:
+        raise ValueError(
+            f"Episodes {missing[:10]} have no success label ({len(missing)} in all). Labels are never "
+            "guessed: add them to the --success_labels file or the success column."
+        )
+    return labels, source
+
+
+def label_returns(cfg: LabelReturnsConfig) -> Path:
+    """Write the labelled copy and return its path."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.dataset_tools import add_features, recompute_stats
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
+    check_output_dir(cfg.output_dir, [meta.root])
+    if meta.total_episodes == 0:
+        raise ValueError(f"Dataset {cfg.dataset.repo_id} at {meta.root} has no episodes; there is nothing to label.")
+    present = [c for c in NEW_COLUMNS if c in meta.features]
+    if present:
+        raise ValueError(
+            f"Dataset already has the columns {present}: it is labelled. Train on it directly, or label "
+            "the original dataset again."
+        )
+    ReturnDefinition(gamma=cfg.gamma, normalization=cfg.normalization)  # validates the settings early
+
+    dataset = LeRobotDataset(cfg.dataset.repo_id, root=meta.root, revision=cfg.dataset.revision)
+    ep_meta = dataset.meta.episodes
+    episodes = [int(e) for e in ep_meta["episode_index"]]
+    lengths = dict(zip(episodes, (int(n) for n in ep_meta["length"]), strict=True))
+    tasks = {e: (str(t[0]) if len(t) else "") for e, t in zip(episodes, ep_meta["tasks"], strict=True)}
+    success, source = resolve_success_labels(cfg, dataset.meta.features, dataset.hf_dataset, episodes)
+
+    labelled, definition = compute_returns(lengths, success, tasks, cfg.gamma, cfg.c_fail, cfg.normalization)
+
+    # add_features slices each column in the parquet row order, which is hf_dataset's order.
+    cols = dataset.hf_dataset.with_format("numpy")
+    row_ep = np.asarray(cols["episode_index"]).reshape(-1)
+    row_t = np.asarray(cols["frame_index"]).reshape(-1)
+    columns = {}
+    for name in (RETURN_KEY, RETURN_RAW_KEY, REWARD_KEY):
+        columns[name] = np.array([labelled[e][name][t] for e, t in zip(row_ep, row_t, strict=True)], np.float32)
+    columns[EPISODE_SUCCESS_KEY] = np.array([success[e] for e in row_ep], dtype=bool)
+    scalar = {"shape": [1], "names": None}
+    features = {
+        RETURN_KEY: (columns[RETURN_KEY], {"dtype": "float32", **scalar}),
+        RETURN_RAW_KEY: (columns[RETURN_RAW_KEY], {"dtype": "float32", **scalar}),
+        REWARD_KEY: (columns[REWARD_KEY], {"dtype": "float32", **scalar}),
+        EPISODE_SUCCESS_KEY: (columns[EPISODE_SUCCESS_KEY], {"dtype": "bool", **scalar}),
+    }
+    repo_id = cfg.output_repo_id or f"{cfg.dataset.repo_id}_returns"
+    with atomic_output_dir(cfg.output_dir, [meta.root]) as work:
+        new = add_features(dataset, features, output_dir=work, repo_id=repo_id)
+        recompute_stats(new)
+        record = {
+            "definition": definition.to_dict(),
+            "source_dataset": cfg.dataset.repo_id,
+            "success_source": source,
+            "episode_success": {str(e): s for e, s in sorted(success.items())},
+        }
+        (work / RETURNS_META_FILE).write_text(json.dumps(record, indent=2))
+    n_success = sum(success.values())
+    logger.info("Labelled %d episodes (%d successes) -> %s", len(episodes), n_success, cfg.output_dir)
+    return Path(cfg.output_dir).resolve()
+
+
+def main(argv: list[str] | None = None) -> None:
+    import draccus
+
+    cfg = draccus.parse(LabelReturnsConfig, args=argv)
+    path = label_returns(cfg)
+    print(f"Labelled dataset written to {path}")

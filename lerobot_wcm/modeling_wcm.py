@@ -1,0 +1,393 @@
+"""The World Critic Model and its LeRobot reward-model wrapper.
+
+WCM reads the last K frames o_{t-K+1..t} and the instruction. Each frame is encoded on its own
+(z), conditioned on the instruction, and a causal transformer trunk gives h at every position.
+The value head reads h only, so V never depends on the action; the world head predicts the next
+latent from h and the action as a gated-FiLM residual, z_{t+1} = z_t + Δ(h_t, a_t).
+
+Positions inside a window are counted from the first frame that exists (padding at an episode
+start is masked out of the attention), so the output at position j is always "the value given
+the j+1 most recent frames". Training applies the losses at every valid position; inference
+reads the last one.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot.rewards.pretrained import PreTrainedRewardModel
+from lerobot_wcm.configuration_wcm import WCMConfig
+from lerobot_wcm.constants import RETURN_KEY, RETURNS_META_FILE
+from lerobot_wcm.encoders import ObservationEncoder
+from lerobot_wcm.language import TextConditioner
+from lerobot_wcm.returns import ReturnDefinition
+from lerobot_wcm.sigreg import SIGReg
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class WCMOutput:
+    """Everything one forward pass computes. Shapes: B samples, K history positions, D latent."""
+
+    value: Tensor  # [B, K]; value[:, -1] is V_t
+    h: Tensor  # [B, K, D] trunk outputs
+    z: Tensor  # [B, K, D] frame latents of the history
+    z_pred: Tensor | None = None  # [B, K, D] predicted next latents (needs actions)
+    z_target: Tensor | None = None  # [B, K, D] encoded next frames, detached (needs the next frame)
+    loss: Tensor | None = None
+    loss_value: Tensor | None = None
+    loss_pred: Tensor | None = None
+    loss_sigreg: Tensor | None = None
+
+
+class GatedFiLMBlock(nn.Module):
+    """hidden <- hidden + sigmoid(gate) * MLP(LN(hidden) * (1 + scale) + shift), all from the action."""
+
+    def __init__(self, dim: int, cond_dim: int, gate_bias: float):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False)
+        self.film = nn.Linear(cond_dim, 3 * dim)
+        # The action reaches every block from the first step; the closed gates and the zero
+        # output layer of WorldHead are what make training start at "next = current".
+        nn.init.zeros_(self.film.bias)
+        self.film.bias.data[2 * dim :] = gate_bias
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, hidden: Tensor, cond: Tensor) -> Tensor:
+        shift, scale, gate = self.film(cond).chunk(3, dim=-1)
+        return hidden + torch.sigmoid(gate) * self.mlp(self.norm(hidden) * (1 + scale) + shift)
+
+
+class WorldHead(nn.Module):
+    """ẑ_{t+1} = z_t + Δ(h_t, a_t); Δ's output layer starts at zero, so training starts at identity."""
+
+    def __init__(self, dim: int, action_dim: int, action_hidden: int, n_blocks: int, gate_bias: float):
+        super().__init__()
+        self.action_encoder = nn.Sequential(
+            nn.Linear(action_dim, action_hidden), nn.GELU(), nn.Linear(action_hidden, action_hidden)
+        )
+        self.inp = nn.Linear(dim, dim)
+        self.blocks = nn.ModuleList(GatedFiLMBlock(dim, action_hidden, gate_bias) for _ in range(n_blocks))
+        self.out_norm = nn.LayerNorm(dim)
+        self.out = nn.Linear(dim, dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, z: Tensor, h: Tensor, action: Tensor) -> Tensor:
+        cond = self.action_encoder(action)
+        hidden = self.inp(h)
+        for block in self.blocks:
+            hidden = block(hidden, cond)
+        return z + self.out(self.out_norm(hidden))
+
+
+def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    mask = mask.to(x.dtype)
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+class WorldCriticModel(nn.Module):
+    """Encoder + language + causal trunk + value head + world head, and the three losses."""
+
+    def __init__(self, config: WCMConfig):
+        super().__init__()
+        self.config = config
+        dim = config.dim_model
+        self.obs_encoder = ObservationEncoder(config)
+        self.language = TextConditioner(config)
+        self.pos_embedding = nn.Embedding(config.n_obs_steps, dim)
+        nn.init.normal_(self.pos_embedding.weight, std=0.02)
+        layer = nn.TransformerEncoderLayer(
+            dim, config.n_heads, config.dim_feedforward, config.dropout, batch_first=True, norm_first=True
+        )
+        self.trunk = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        self.trunk_norm = nn.LayerNorm(dim)
+        self.value_head = nn.Sequential(
+            nn.Linear(dim, config.value_hidden_dim), nn.GELU(), nn.Linear(config.value_hidden_dim, 1)
+        )
+        self.world_head = WorldHead(
+            dim, config.action_dim, config.action_hidden_dim, config.world_n_blocks, config.world_gate_bias_init
+        )
+        self.sigreg = SIGReg(config.sigreg_num_directions, config.sigreg_num_knots, config.sigreg_t_max)
+
+    def run_trunk(self, z: Tensor, valid: Tensor, tasks: list[str]) -> Tensor:
+        """h [B, K, D] from history latents z [B, K, D] and their validity mask [B, K]."""
+        b, k, _ = z.shape
+        positions = (valid.long().cumsum(1) - 1).clamp(min=0)
+        x = self.language(z, tasks) + self.pos_embedding(positions)
+        # Causal attention over frames that exist; a padded query still sees itself so that no
+        # row is fully masked (its outputs are never used in a loss or a value).
+        causal = torch.ones(k, k, dtype=torch.bool, device=z.device).tril()
+        eye = torch.eye(k, dtype=torch.bool, device=z.device)
+        allowed = causal & (valid[:, None, :] | eye)  # [B, K(query), K(key)]
+        attn_mask = torch.zeros(allowed.shape, dtype=x.dtype, device=z.device).masked_fill(~allowed, float("-inf"))
+        attn_mask = attn_mask.repeat_interleave(self.config.n_heads, dim=0)
+        return self.trunk_norm(self.trunk(x, mask=attn_mask))
+
+    def forward(
+        self,
+        obs: dict[str, Tensor],
+        tasks: list[str],
+        valid: Tensor,
+        action: Tensor | None = None,
+        action_valid: Tensor | None = None,
+        returns: Tensor | None = None,
+        sigreg_seed: int = 0,
+    ) -> WCMOutput:
+        """Run the critic on windows of K (history) or K+1 (history + next frame) frames.
+
+        Args:
+            obs: observation tensors shaped [B, T, ...] with T in {K, K+1}.
+            tasks: one instruction per sample.
+            valid: [B, T] bool, False where LeRobot padded across an episode boundary.
+            action: [B, K, A] actions a_{t-K+1..t} (needed for the world head).
+            action_valid: [B, K] bool.
+            returns: [B, K] normalised returns at the history positions; with it, losses are computed.
+        """
+        k = self.config.n_obs_steps
+        z_all = self.obs_encoder(obs)
+        z, h_valid = z_all[:, :k], valid[:, :k]
+        h = self.run_trunk(z, h_valid, tasks)
+        out = WCMOutput(value=self.value_head(h).squeeze(-1), h=h, z=z)
+
+        if action is not None:
+            out.z_pred = self.world_head(z, h, action)
+        has_next = z_all.shape[1] == k + 1
+        if has_next:
+            out.z_target = z_all[:, 1:].detach()
+        if returns is None:
+            return out
+
+        out.loss_value = _masked_mean((out.value - returns).square(), h_valid)
+        loss = out.loss_value
+        if self.config.lambda_pred > 0:
+            if out.z_pred is None or out.z_target is None:
+                raise ValueError("lambda_pred > 0 needs the actions and the next frame in the batch.")
+            pred_valid = h_valid & valid[:, 1:]
+            if action_valid is not None:
+                pred_valid = pred_valid & action_valid
+            per_pos = (out.z_pred - out.z_target).square().mean(-1)
+            out.loss_pred = _masked_mean(per_pos, pred_valid)
+            loss = loss + self.config.lambda_pred * out.loss_pred
+        if self.config.eta_sigreg > 0:
+            target = z if self.config.sigreg_on == "z" else h
+            gen = torch.Generator(device=target.device).manual_seed(sigreg_seed)
+            out.loss_sigreg = self.sigreg(target.transpose(0, 1), h_valid.transpose(0, 1), generator=gen)
+            loss = loss + self.config.eta_sigreg * out.loss_sigreg
+        out.loss = loss
+        return out
+
+
+class WCMRewardModel(PreTrainedRewardModel):
+    """LeRobot reward model `wcm`: train with `lerobot-train --reward_model.type=wcm`."""
+
+    config_class = WCMConfig
+    name = "wcm"
+
+    def __init__(self, config: WCMConfig, dataset_stats: Any = None, dataset_meta: Any = None, **kwargs: Any):
+        super().__init__(config)
+        if dataset_meta is not None:
+            fill_config_from_dataset(config, dataset_meta)
+        config.validate_features()
+        self.model = WorldCriticModel(config)
+        self._init_return_tables()
+        self.register_buffer("_step", torch.zeros((), dtype=torch.long), persistent=False)
+
+    def _init_return_tables(self) -> None:
+        rd = self.config.return_definition
+        tasks = rd.tasks if rd is not None else []
+        self._return_task_row = {t: i for i, t in enumerate(tasks)}
+        ab = [rd.scale_offset(t) for t in tasks] if rd is not None else []
+        table = torch.tensor(ab, dtype=torch.float32).reshape(-1, 2)
+        self.register_buffer("_return_ab", table, persistent=False)
+
+    # ---- batch plumbing -------------------------------------------------------------------
+    def _obs_keys(self) -> list[str]:
+        keys = list(self.config.camera_keys)
+        if self.config.state_key is not None:
+            keys.append(self.config.state_key)
+        return keys
+
+    def _prepare(self, batch: dict[str, Any]) -> tuple[dict[str, Tensor], list[str], Tensor]:
+        """Observations with a time axis [B, T, ...], the task strings, and the validity mask."""
+        k = self.config.n_obs_steps
+        obs: dict[str, Tensor] = {}
+        for key in self._obs_keys():
+            if key not in batch:
+                raise KeyError(
+                    f"Batch has no {key!r}; this critic reads {self._obs_keys()}. "
+                    "Check the dataset's features against the critic's config (input_features)."
+                )
+            x = batch[key]
+            feature_ndim = len(self.config.input_features[key].shape)
+            if x.dim() == feature_ndim + 1:  # [B, ...]: one frame per sample
+                x = x.unsqueeze(1)
+            if x.dim() != feature_ndim + 2 or x.shape[1] not in (k, k + 1):
+                raise ValueError(
+                    f"{key} has shape {tuple(x.shape)}; expected [B, K={k} or K+1, "
+                    f"*{tuple(self.config.input_features[key].shape)}] (history, optionally with the next frame)."
+                )
+            obs[key] = x
+        t = next(iter(obs.values())).shape[1]
+        b = next(iter(obs.values())).shape[0]
+        pad = next((batch[f"{key}_is_pad"] for key in obs if f"{key}_is_pad" in batch), None)
+        valid = torch.ones(b, t, dtype=torch.bool, device=obs[next(iter(obs))].device) if pad is None else ~pad.bool()
+        if valid.shape != (b, t):
+            raise ValueError(f"padding mask has shape {tuple(valid.shape)}, expected {(b, t)}")
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError("Batch has no 'task' (the language instruction, one string per sample).")
+        if isinstance(tasks, str):
+            tasks = [tasks] * b
+        return obs, list(tasks), valid
+
+    def history_returns(self, returns_t: Tensor, tasks: list[str]) -> Tensor:
+        """Normalised returns at the K history positions from G_t alone.
+
+        LeRobot windows only observation/action/reward keys, so `return` arrives for the current
+        frame. Every step before an episode's last has r = -1, hence G_{t-1} = -1 + γ G_t on the
+        raw scale: undo the normalisation, recurse n steps back in closed form, normalise again.
+        Positions that fall before the episode start are masked by the caller.
+        """
+        rd = self.config.return_definition
+        if rd is None:
+            raise ValueError(
+                "This critic has no return definition. Label the dataset with `lerobot-wcm label-returns` "
+                "and train on the labelled copy."
+            )
+        unknown = sorted({t for t in tasks if t not in self._return_task_row})
+        if unknown:
+            raise KeyError(f"Tasks {unknown} have no return constants; known: {rd.tasks}.")
+        rows = torch.tensor([self._return_task_row[t] for t in tasks], device=returns_t.device)
+        a, b = self._return_ab[rows, 0], self._return_ab[rows, 1]
+        raw_t = (returns_t.double() - b.double()) / a.double()
+        k = self.config.n_obs_steps
+        n = torch.arange(k - 1, -1, -1, device=returns_t.device, dtype=torch.float64)  # steps back
+        g = rd.gamma
+        discount = g**n
+        offset = n if g == 1.0 else (1 - discount) / (1 - g)
+        raw = discount * raw_t[:, None] - offset
+        return (a[:, None].double() * raw + b[:, None].double()).to(returns_t.dtype)
+
+    def _run(self, batch: dict[str, Any], with_losses: bool) -> WCMOutput:
+        obs, tasks, valid = self._prepare(batch)
+        action = batch.get("action")
+        action_valid = None
+        if action is not None:
+            if action.dim() == 2:
+                action = action.unsqueeze(1)
+            action = action[:, : self.config.n_obs_steps]
+            if "action_is_pad" in batch:
+                action_valid = ~batch["action_is_pad"].bool()[:, : self.config.n_obs_steps]
+        returns = None
+        if with_losses:
+            if RETURN_KEY not in batch:
+                raise KeyError(
+                    f"Batch has no {RETURN_KEY!r} column. Train on a dataset labelled with "
+                    "`lerobot-wcm label-returns` (and make sure lerobot_wcm is imported so the column "
+                    "survives LeRobot's preprocessor)."
+                )
+            returns_t = batch[RETURN_KEY].reshape(-1).float()
+            if not torch.isfinite(returns_t).all():
+                raise ValueError("The `return` column holds NaN or inf values; relabel the dataset.")
+            returns = self.history_returns(returns_t, tasks)
+        seed = int(self._step.item())
+        return self.model(obs, tasks, valid, action, action_valid, returns, sigreg_seed=seed)
+
+    # ---- LeRobot API ----------------------------------------------------------------------
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
+        out = self._run(batch, with_losses=True)
+        if not torch.isfinite(out.loss):
+            bad = [k for k, v in batch.items() if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all()]
+            raise FloatingPointError(f"WCM loss is not finite; batch keys with NaN/inf: {bad or 'none (model diverged)'}")
+        if self.training:
+            self._step += 1
+        logs = {"loss_value": out.loss_value.item()}
+        if out.loss_pred is not None:
+            logs["loss_pred"] = out.loss_pred.item()
+        if out.loss_sigreg is not None:
+            logs["loss_sigreg"] = out.loss_sigreg.item()
+        return out.loss, logs
+
+    @torch.no_grad()
+    def compute_reward(self, batch: dict[str, Any]) -> Tensor:
+        """V_t for each sample (normalised return space, [-1, 1]), from its K-frame history."""
+        return self._run(batch, with_losses=False).value[:, -1]
+
+    def get_optim_params(self) -> Any:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # ---- checkpoints and the Hub ------------------------------------------------------------
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        # The base class loads non-strictly and only logs missing keys, which silently yields
+        # a random critic when the checkpoint and config disagree. Refuse instead.
+        from safetensors import safe_open
+        from safetensors.torch import load_model
+
+        with safe_open(model_file, framework="pt") as f:
+            saved = {k: f.get_slice(k).get_shape() for k in f.keys()}  # noqa: SIM118
+        expected = {k: list(v.shape) for k, v in model.state_dict().items()}
+        missing = sorted(set(expected) - set(saved))
+        unexpected = sorted(set(saved) - set(expected))
+        shapes = sorted(k for k in set(saved) & set(expected) if list(saved[k]) != expected[k])
+        if missing or unexpected or shapes:
+            raise ValueError(
+                f"Checkpoint {model_file} does not match the critic's config: missing={missing[:5]}, "
+                f"unexpected={unexpected[:5]}, shape mismatch={shapes[:5]}. Load it with the config saved "
+                "next to it (do not override architecture fields)."
+            )
+        from lerobot.utils.device_utils import resolve_safetensors_device
+
+        load_model(model, model_file, strict=True, device=resolve_safetensors_device(map_location))
+        return model
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        # Every saved critic (checkpoints included) carries its model card, so `push_to_hub`
+        # (HubMixin: save_pretrained + upload_folder) uploads weights, config and card together.
+        from lerobot_wcm.hub import render_model_card
+
+        super()._save_pretrained(save_directory)
+        card = render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
+        card.save(str(Path(save_directory) / "README.md"))
+
+    def push_model_to_hub(self, cfg: Any, state_dict: Any = None, dataset_meta: Any = None, **kwargs: Any) -> None:
+        # LeRobot 0.6.1's lerobot-train calls push_model_to_hub(cfg, state_dict=..., dataset_meta=...)
+        # but PreTrainedRewardModel.push_model_to_hub takes only cfg (a TypeError at the end of
+        # training). This override accepts both. The state dict is only needed under FSDP, which
+        # a critic of this size never uses.
+        from lerobot_wcm.hub import push_critic
+
+        push_critic(self, repo_id=self.config.repo_id, train_cfg=cfg)
+
+    def generate_model_card(self, *args: Any, **kwargs: Any):
+        from lerobot_wcm.hub import render_model_card
+
+        return render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
+
+
+def fill_config_from_dataset(config: WCMConfig, dataset_meta: Any) -> None:
+    """Fill what a fresh critic learns from its dataset: features, tasks, return constants."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    if not config.input_features:
+        config.input_features = dataset_to_policy_features(dataset_meta.features)
+    if config.dataset_repo_id is None:
+        config.dataset_repo_id = dataset_meta.repo_id
+    if not config.tasks and dataset_meta.tasks is not None:
+        config.tasks = sorted(str(t) for t in dataset_meta.tasks.index)
+    if config.return_definition is None:
+        path = Path(dataset_meta.root) / RETURNS_META_FILE
+        if path.is_file():
+            config.return_definition = ReturnDefinition.from_dict(json.loads(path.read_text())["definition"])
+        else:
+            logger.warning("Dataset at %s has no %s: it cannot be used for training.", dataset_meta.root, RETURNS_META_FILE)

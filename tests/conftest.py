@@ -1,0 +1,64 @@
+"""Shared fixtures: a tiny generated dataset, its labelled copy, and tiny local HF models."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import pytest
+
+# Nothing in the suite may reach the Hub: every model and dataset is built locally.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+
+def dir_digest(root: Path) -> dict[str, str]:
+    """Content hash of every file under root: proves a tool left its input untouched."""
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(Path(root).rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="session")
+def toy_dataset(tmp_path_factory) -> Path:
+    from lerobot_wcm.datagen.toy import ToyGenConfig, generate
+
+    root = tmp_path_factory.mktemp("data") / "toy"
+    return generate(ToyGenConfig(output_dir=root, repo_id="local/toy", episodes_per_kind=3, seed=0))
+
+
+@pytest.fixture(scope="session")
+def labelled_dataset(toy_dataset, tmp_path_factory) -> Path:
+    from lerobot_wcm.dataset_io import DatasetSource
+    from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns
+
+    out = tmp_path_factory.mktemp("labelled") / "toy_returns"
+    cfg = LabelReturnsConfig(
+        dataset=DatasetSource(repo_id="local/toy", root=str(toy_dataset)), output_dir=out, output_repo_id="local/toy_returns"
+    )
+    return label_returns(cfg)
+
+
+@pytest.fixture(scope="session")
+def labelled_meta(labelled_dataset):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    return LeRobotDatasetMetadata("local/toy_returns", root=labelled_dataset)
+
+
+@pytest.fixture(scope="session")
+def tiny_clip(tmp_path_factory) -> Path:
+    from tiny_models import save_tiny_clip_text
+
+    return save_tiny_clip_text(tmp_path_factory.mktemp("models") / "tiny_clip")
+
+
+@pytest.fixture(scope="session")
+def tiny_vit(tmp_path_factory) -> Path:
+    from tiny_models import save_tiny_vit
+
+    return save_tiny_vit(tmp_path_factory.mktemp("models") / "tiny_vit")

@@ -1,0 +1,227 @@
+"""WCM model behaviour: shapes, action-free value, identity start, SIGReg, masking, errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+
+from lerobot_wcm.configuration_wcm import WCMConfig
+from lerobot_wcm.modeling_wcm import WCMRewardModel
+from lerobot_wcm.returns import ReturnDefinition
+from lerobot_wcm.sigreg import SIGReg
+
+TASKS = ["reach the red target", "reach the blue target"]
+CAMS = ["observation.images.front", "observation.images.wrist"]
+
+
+def make_critic(cameras=CAMS[:1], **kw) -> WCMRewardModel:
+    torch.manual_seed(0)
+    features = {c: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in cameras}
+    features["observation.state"] = PolicyFeature(FeatureType.STATE, (4,))
+    features["action"] = PolicyFeature(FeatureType.ACTION, (2,))
+    rd = ReturnDefinition(c_fail=dict.fromkeys(TASKS, 10.0), raw_min=dict.fromkeys(TASKS, -20.0), raw_max=dict.fromkeys(TASKS, 0.0))
+    defaults = dict(input_features=features, tasks=TASKS, text_encoder=None, return_definition=rd, device="cpu", dim_model=32, n_heads=2, cnn_channels=(8, 16), dim_feedforward=64, value_hidden_dim=32, action_hidden_dim=16, sigreg_num_directions=64)
+    return WCMRewardModel(WCMConfig(**{**defaults, **kw})).eval()
+
+
+def make_batch(critic: WCMRewardModel, b: int = 4, t: int | None = None, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    k = critic.config.n_obs_steps
+    t = k + 1 if t is None else t
+    batch = {c: torch.rand(b, t, 3, 32, 32, generator=g) for c in critic.config.camera_keys}
+    batch["observation.state"] = torch.randn(b, t, 4, generator=g)
+    batch["action"] = torch.randn(b, k, 2, generator=g)
+    batch["task"] = [TASKS[i % 2] for i in range(b)]
+    batch["return"] = torch.rand(b, generator=g) * 2 - 1
+    return batch
+
+
+@pytest.mark.parametrize("cameras", [CAMS[:1], CAMS])
+def test_shapes_and_loss_terms(cameras):
+    critic = make_critic(cameras)
+    batch = make_batch(critic)
+    obs, tasks, valid = critic._prepare(batch)
+    out = critic.model(obs, tasks, valid, batch["action"], returns=critic.history_returns(batch["return"], tasks))
+    k, d = 3, 32
+    assert out.value.shape == (4, k) and out.h.shape == (4, k, d) and out.z.shape == (4, k, d)
+    assert out.z_pred.shape == out.z_target.shape == (4, k, d)
+    assert not out.z_target.requires_grad
+    for term in (out.loss, out.loss_value, out.loss_pred, out.loss_sigreg):
+        assert term.ndim == 0 and torch.isfinite(term)
+    cfg = critic.config
+    assert torch.allclose(out.loss, out.loss_value + cfg.lambda_pred * out.loss_pred + cfg.eta_sigreg * out.loss_sigreg)
+    assert critic.compute_reward(batch).shape == (4,)
+
+
+def test_value_does_not_depend_on_the_action():
+    critic = make_critic()
+    batch = make_batch(critic)
+    action = batch["action"].clone().requires_grad_(True)
+    obs, tasks, valid = critic._prepare(batch)
+    out = critic.model(obs, tasks, valid, action)
+    (grad,) = torch.autograd.grad(out.value.sum(), action, allow_unused=True)
+    assert grad is None or torch.count_nonzero(grad) == 0
+    other = dict(batch, action=torch.randn_like(batch["action"]))
+    assert torch.equal(critic.compute_reward(batch), critic.compute_reward(other))
+
+
+def test_world_head_starts_at_identity_and_then_uses_the_action():
+    critic = make_critic()
+    batch = make_batch(critic)
+    obs, tasks, valid = critic._prepare(batch)
+    out = critic.model(obs, tasks, valid, batch["action"])
+    assert torch.allclose(out.z_pred, out.z, atol=1e-6)
+    # A few optimisation steps move it away from identity, through the action.
+    critic.train()
+    opt = torch.optim.SGD(critic.parameters(), lr=0.1)
+    for _ in range(3):
+        loss, _ = critic.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    critic.eval()
+    a = torch.randn_like(batch["action"])
+    z_pred_1 = critic.model(obs, tasks, valid, a).z_pred
+    z_pred_2 = critic.model(obs, tasks, valid, a + 1.0).z_pred
+    assert not torch.equal(z_pred_1, z_pred_2)
+
+
+def test_sigreg_is_small_for_gaussians_and_large_for_collapse():
+    torch.manual_seed(0)
+    sigreg = SIGReg(num_directions=256)
+    gaussian = sigreg(torch.randn(4, 256, 32))
+    collapsed = sigreg(torch.randn(1, 1, 32).expand(4, 256, 32) + 0.01 * torch.randn(4, 256, 32))
+    shrunk = sigreg(0.1 * torch.randn(4, 256, 32))
+    # Under the null, N * integral of |ecf - cf|^2 is O(1) (about 1.06 for this weight and grid).
+    assert gaussian < 1.5
+    assert collapsed > 50 * gaussian and shrunk > 20 * gaussian
+    # The mask drops samples: a padded garbage sample must not change the statistic.
+    x = torch.randn(2, 64, 16)
+    mask = torch.ones(2, 64, dtype=torch.bool)
+    x_bad, mask_bad = torch.cat([x, torch.full((2, 1, 16), 50.0)], 1), torch.cat([mask, torch.zeros(2, 1, dtype=torch.bool)], 1)
+    g1, g2 = (torch.Generator().manual_seed(1) for _ in range(2))
+    assert torch.allclose(sigreg(x, mask, g1), sigreg(x_bad, mask_bad, g2), atol=1e-5)
+
+
+def test_padding_at_episode_start_is_ignored_and_positions_count_from_the_first_frame():
+    critic = make_critic()
+    batch = make_batch(critic, b=2, t=3)
+    # Episode start: only the last frame of the window exists.
+    pad = torch.tensor([[True, True, False]] * 2)
+    padded = dict(batch, **{f"{k}_is_pad": pad for k in ("observation.images.front", "observation.state")})
+    noisy = dict(padded)
+    noisy["observation.images.front"] = batch["observation.images.front"].clone()
+    noisy["observation.images.front"][:, :2] = torch.rand(2, 2, 3, 32, 32)
+    noisy["observation.state"] = batch["observation.state"].clone()
+    noisy["observation.state"][:, :2] = 100.0
+    v_padded = critic.compute_reward(padded)
+    assert torch.allclose(v_padded, critic.compute_reward(noisy), atol=1e-6)
+    # The same single frame placed first in a full window gives the same value at position 0.
+    shifted = {k: (v.flip(1) if torch.is_tensor(v) and v.dim() > 2 else v) for k, v in batch.items()}
+    obs, tasks, valid = critic._prepare(shifted)
+    first_position = critic.model(obs, tasks, valid).value[:, 0]
+    assert torch.allclose(v_padded, first_position, atol=1e-5)
+
+
+def test_history_returns_recurse_on_the_raw_scale():
+    critic = make_critic(return_definition=ReturnDefinition(gamma=0.5, c_fail={t: 10.0 for t in TASKS}, raw_min={t: -20.0 for t in TASKS}, raw_max={t: 0.0 for t in TASKS}))
+    rd = critic.config.return_definition
+    g_t = torch.tensor([-3.0, -10.0])
+    norm = torch.tensor(rd.normalize(g_t.numpy(), TASKS[0]), dtype=torch.float32)
+    hist = critic.history_returns(norm, TASKS[:1] * 2)
+    raw = torch.tensor(rd.denormalize(hist.numpy(), TASKS[0]))
+    # G_{t-1} = -1 + 0.5 G_t, G_{t-2} = -1 + 0.5 G_{t-1}
+    expected = torch.tensor([[-1 + 0.5 * (-1 + 0.5 * -3.0), -1 + 0.5 * -3.0, -3.0], [-1 + 0.5 * (-1 + 0.5 * -10), -1 + 0.5 * -10, -10.0]], dtype=torch.float64)
+    assert torch.allclose(raw, expected, atol=1e-5)
+
+
+def test_lambda_zero_and_single_frame_ablations():
+    history = make_critic(lambda_pred=0.0)
+    loss, logs = history.train().forward(make_batch(history))
+    assert "loss_pred" not in logs and torch.isfinite(loss)
+    single = make_critic(n_obs_steps=1, lambda_pred=0.0)
+    batch = make_batch(single, t=1)
+    assert single.config.observation_delta_indices == [0, 1] and single.config.action_delta_indices == [0]
+    assert single.compute_reward(batch).shape == (4,)
+    squeezed = {k: (v[:, 0] if torch.is_tensor(v) and v.dim() > 2 else v) for k, v in batch.items()}
+    assert torch.allclose(single.compute_reward(batch), single.compute_reward(squeezed))
+
+
+def test_sigreg_placement_is_configurable():
+    for target in ("z", "h"):
+        critic = make_critic(sigreg_on=target, lambda_pred=0.0)
+        batch = make_batch(critic)
+        obs, tasks, valid = critic._prepare(batch)
+        out = critic.model(obs, tasks, valid, returns=critic.history_returns(batch["return"], tasks), sigreg_seed=3)
+        x = out.z if target == "z" else out.h
+        expected = critic.model.sigreg(x.transpose(0, 1), valid[:, :3].T, torch.Generator().manual_seed(3))
+        assert torch.allclose(out.loss_sigreg, expected)
+
+
+def test_clip_text_encoder_conditions_on_the_instruction_and_caches_it(tiny_clip):
+    critic = make_critic(text_encoder=str(tiny_clip), tasks=[])
+    calls = []
+    critic.model.language.text_model.register_forward_hook(lambda *a: calls.append(1))
+    batch = make_batch(critic)
+    same = dict(batch, task=[TASKS[0]] * 4)
+    other = dict(batch, task=[TASKS[1]] * 4)
+    v1, v2 = critic.compute_reward(same), critic.compute_reward(other)
+    assert not torch.allclose(v1, v2)
+    critic.compute_reward(same)
+    assert len(calls) == 2  # one text-encoder call per new instruction, none for a cached one
+    assert not any(p.requires_grad for p in critic.model.language.text_model.parameters())
+
+
+def test_hf_vision_tower_frozen(tiny_vit):
+    critic = make_critic(vision_encoder="hf", vision_pretrained_name=str(tiny_vit), freeze_vision_encoder=True)
+    tower = critic.model.obs_encoder.encoder.tower
+    critic.train()
+    assert not tower.training
+    trainable = {id(p) for p in critic.get_optim_params()}
+    assert not any(id(p) in trainable for p in tower.parameters())
+    loss, _ = critic.forward(make_batch(critic))
+    loss.backward()
+    assert all(p.grad is None for p in tower.parameters())
+    assert critic.model.obs_encoder.encoder.proj.weight.grad is not None
+
+
+def test_vit_encoder_from_scratch_trains():
+    critic = make_critic(vision_encoder="vit", vit_patch_size=8).train()
+    loss, _ = critic.forward(make_batch(critic))
+    loss.backward()
+    assert critic.model.obs_encoder.encoder.patch.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    ("mutate", "error", "match"),
+    [
+        (lambda b: b.pop("observation.images.front"), KeyError, "this critic reads"),
+        (lambda b: b.update({"observation.state": torch.zeros(4, 7, 4)}), ValueError, "expected"),
+        (lambda b: b.pop("return"), KeyError, "label-returns"),
+        (lambda b: b.update({"return": torch.full((4,), float("nan"))}), ValueError, "NaN"),
+        (lambda b: b.update({"task": ["open the door"] * 4}), KeyError, "open the door"),
+    ],
+)
+def test_bad_batches_raise_clear_errors(mutate, error, match):
+    critic = make_critic().train()
+    batch = make_batch(critic)
+    mutate(batch)
+    with pytest.raises(error, match=match):
+        critic.forward(batch)
+
+
+def test_unknown_task_at_inference_names_the_fix():
+    critic = make_critic()
+    batch = make_batch(critic)
+    with pytest.raises(KeyError, match="not seen in training"):
+        critic.compute_reward(dict(batch, task=["open the door"] * 4))
+
+
+def test_bad_configs_raise():
+    with pytest.raises(ValueError, match="vision_pretrained_name"):
+        WCMConfig(vision_encoder="hf", device="cpu")
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        WCMConfig(n_obs_steps=0, device="cpu")
+    with pytest.raises(ValueError, match="image_features"):
+        make_critic(image_features=["observation.images.side"])

@@ -1,0 +1,119 @@
+"""A real `lerobot-train --reward_model.type=wcm` run on a tiny dataset, and its checkpoint."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+STEPS = 200
+
+
+def _batches(critic, root: Path, n: int = 4, batch_size: int = 32):
+    """Fixed, preprocessed training batches (the same windows lerobot-train builds)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/toy_returns", root=root, delta_timestamps=resolve_delta_timestamps(critic.config, critic_meta(root)))
+    g = torch.Generator().manual_seed(0)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, generator=g)
+    return [b for _, b in zip(range(n), loader, strict=False)]
+
+
+def critic_meta(root: Path):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    return LeRobotDatasetMetadata("local/toy_returns", root=root)
+
+
+@pytest.fixture(scope="module")
+def trained(labelled_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "wcm"
+    cmd = [
+        str(Path(sys.executable).parent / "lerobot-train"),
+        "--reward_model.type=wcm",
+        "--dataset.repo_id=local/toy_returns",
+        f"--dataset.root={labelled_dataset}",
+        "--reward_model.text_encoder=null",
+        "--reward_model.device=cpu",
+        "--reward_model.dim_model=64",
+        "--reward_model.cnn_channels=[16,32,64]",
+        "--reward_model.sigreg_num_directions=256",
+        "--reward_model.optimizer_lr=1e-3",
+        f"--output_dir={out}",
+        f"--steps={STEPS}",
+        "--batch_size=16",
+        "--num_workers=0",
+        f"--log_freq={STEPS // 3}",
+        f"--save_freq={STEPS}",
+        "--seed=0",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    (out / "train.log").write_text(proc.stderr)
+    return out
+
+
+def test_checkpoint_has_weights_config_processors_and_return_definition(trained):
+    ckpt = trained / "checkpoints" / "last" / "pretrained_model"
+    names = {p.name for p in ckpt.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "train_config.json"} <= names
+    assert not any(n.endswith((".pt", ".pth", ".bin", ".pkl")) for n in names)
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["type"] == "wcm"
+    assert config["return_definition"]["normalization"] == "global"
+    assert config["tasks"] == ["reach the blue target", "reach the red target"]
+
+
+def test_training_beats_the_untrained_critic_and_the_mean_baseline(trained, labelled_dataset):
+    from lerobot_wcm.loading import load_critic
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+
+    critic, pre = load_critic(trained)
+    torch.manual_seed(0)
+    untrained = WCMRewardModel(critic.config).eval()
+    batches = [pre(b) for b in _batches(critic, labelled_dataset)]
+
+    def value_mse(model) -> float:
+        errs = [(model.compute_reward(b) - b["return"].float()).square() for b in batches]
+        return torch.cat(errs).mean().item()
+
+    returns = torch.cat([b["return"].float() for b in batches])
+    baseline = (returns - returns.mean()).square().mean().item()  # best constant predictor
+    trained_mse, untrained_mse = value_mse(critic), value_mse(untrained)
+    assert trained_mse < 0.5 * untrained_mse
+    assert trained_mse < baseline, (trained_mse, baseline)
+    # The logged training loss fell too.
+    losses = [float(tok.split(":")[1]) for tok in (trained / "train.log").read_text().split() if tok.startswith("loss:")]
+    assert len(losses) >= 2 and losses[-1] < losses[0]
+
+
+def test_from_pretrained_round_trip_is_bit_exact(trained, labelled_dataset, tmp_path):
+    from lerobot_wcm.loading import load_critic
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+
+    critic, pre = load_critic(trained)
+    batch = pre(_batches(critic, labelled_dataset, n=1)[0])
+    critic.save_pretrained(tmp_path / "copy")
+    again = WCMRewardModel.from_pretrained(tmp_path / "copy")
+    assert torch.equal(critic.compute_reward(batch), again.compute_reward(batch))
+    assert again.config.return_definition == critic.config.return_definition
+    rd = again.config.return_definition
+    assert rd.raw_min and rd.denormalize(1.0, rd.tasks[0]) == pytest.approx(rd.raw_max[rd.tasks[0]])
+
+
+def test_mismatched_checkpoint_config_is_refused(trained):
+    from lerobot.configs.rewards import RewardModelConfig
+
+    from lerobot_wcm.loading import resolve_pretrained_dir
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+
+    path = resolve_pretrained_dir(trained)
+    config = RewardModelConfig.from_pretrained(path)
+    config.dim_model = 32
+    with pytest.raises(ValueError, match="does not match the critic's config"):
+        WCMRewardModel.from_pretrained(path, config=config)
