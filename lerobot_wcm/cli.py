@@ -9,7 +9,7 @@ import sys
 # subcommand -> (module with a `main(argv)`, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("lerobot_wcm.demo", "CPU demo: generate data, label returns, train and evaluate critics"),
-    "make-dataset": ("lerobot_wcm.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy)"),
+    "make-dataset": ("lerobot_wcm.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy, metaworld)"),
     "label-returns": ("lerobot_wcm.label_returns", "write a dataset copy with per-frame returns"),
     "eval-critic": ("lerobot_wcm.eval_critic", "value curves, AUROC and videos of a trained critic"),
 }

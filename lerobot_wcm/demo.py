@@ -12,6 +12,7 @@ the same split. Every step is an ordinary command; the demo prints each one befo
 from __future__ import annotations
 
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -42,11 +43,11 @@ class DemoConfig:
 
     @property
     def n_episodes_per_kind(self) -> int:
-        return self.episodes_per_kind or (8 if self.quick else 40)
+        return self.episodes_per_kind or (16 if self.quick else 60)
 
     @property
     def n_steps(self) -> int:
-        return self.steps or (150 if self.quick else 1500)
+        return self.steps or (300 if self.quick else 2000)
 
 
 def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -68,7 +69,9 @@ def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int
 
 def run(cmd: list[str]) -> None:
     print(f"\n$ {shlex.join(cmd)}", flush=True)
-    subprocess.run(cmd, check=True)
+    # One intra-op thread per process: the data-loader worker has the other core, and two OpenMP
+    # threads contending with it for 2 cores make small matmuls tens of times slower.
+    subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
 def format_table(results: dict[str, dict]) -> str:
@@ -105,11 +108,12 @@ def demo(cfg: DemoConfig) -> dict[str, dict]:
                 f"--dataset.episodes={json.dumps(train_eps).replace(' ', '')}",
                 "--reward_model.text_encoder=null",
                 "--reward_model.device=cpu",
+                "--reward_model.optimizer_lr=1e-3",
                 *CRITICS[name],
                 f"--output_dir={run_dir}",
                 f"--steps={cfg.n_steps}",
                 "--batch_size=32",
-                "--num_workers=0",
+                "--num_workers=1",
                 f"--log_freq={max(cfg.n_steps // 10, 1)}",
                 f"--save_freq={cfg.n_steps}",
                 f"--seed={cfg.seed}",

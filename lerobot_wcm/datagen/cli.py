@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import sys
 
-GENERATORS = {"toy": ("lerobot_wcm.datagen.toy", "ToyGenConfig")}
+GENERATORS = {
+    "toy": ("lerobot_wcm.datagen.toy", "ToyGenConfig"),
+    "metaworld": ("lerobot_wcm.datagen.metaworld", "MetaWorldGenConfig"),
+}
 
 
 def main(argv: list[str]) -> None:

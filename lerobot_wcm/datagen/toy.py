@@ -19,6 +19,7 @@ from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
 
 TASKS = {"reach the red target": (220, 40, 40), "reach the blue target": (40, 80, 220)}
 CAMERA = "observation.images.top"
+STEP = 0.03  # distance moved per step at full speed; a success takes about 15-25 steps
 
 
 @dataclass
@@ -27,7 +28,7 @@ class ToyGenConfig:
     repo_id: str = "local/wcm_toy"
     episodes_per_kind: int = 8
     image_size: int = 32
-    max_steps: int = 40
+    max_steps: int = 60
     seed: int = 0
     fps: int = 10
     tasks: tuple[str, ...] = tuple(TASKS)
@@ -43,13 +44,13 @@ def _render(agent: np.ndarray, target: np.ndarray, color: tuple[int, int, int], 
 
 def _rollout(cfg: ToyGenConfig, rng: np.random.Generator, task: str, kind: str, reset: tuple, stall_at: int | None):
     agent, target = (x.copy() for x in reset)
-    aim = target + (rng.uniform(0.2, 0.3) * rng.choice([-1, 1], size=2) if kind == "near_success" else 0.0)
+    aim = target + (rng.uniform(0.15, 0.25) * rng.choice([-1, 1], size=2) if kind == "near_success" else 0.0)
     aim = np.clip(aim, 0.0, 1.0)
     images, states, actions, success = [], [], [], []
     for t in range(cfg.max_steps):
         images.append(_render(agent, target, TASKS[task], cfg.image_size))
         states.append(agent.copy())
-        reached = bool(np.linalg.norm(agent - target) < 0.06)
+        reached = bool(np.linalg.norm(agent - target) < 0.05)
         success.append(reached)
         if reached:
             actions.append(np.zeros(2))
@@ -59,10 +60,10 @@ def _rollout(cfg: ToyGenConfig, rng: np.random.Generator, task: str, kind: str, 
         elif stall_at is not None and t >= stall_at:
             action = rng.normal(0, 0.02, size=2)
         else:
-            action = np.clip((aim - agent) / 0.08, -1, 1)
+            action = np.clip((aim - agent) / 0.04, -1, 1)
         action = action + rng.normal(0, 0.05, size=2)
         actions.append(action)
-        agent = np.clip(agent + 0.06 * action, 0.0, 1.0)
+        agent = np.clip(agent + STEP * action, 0.0, 1.0)
     return images, np.array(states), np.array(actions), np.array(success)
 
 
@@ -74,7 +75,9 @@ def _episodes(cfg: ToyGenConfig) -> Iterator[Episode]:
             plans = []
             paired = (rng.uniform(0.1, 0.4, size=2), rng.uniform(0.6, 0.9, size=2))
             plans.append(("success", paired, None, reset_id))
-            plans.append(("stall", paired, int(rng.integers(2, 8)), reset_id))
+            # Freeze somewhere in the first two thirds of the paired success's path.
+            path = int(np.abs(paired[1] - paired[0]).max() / STEP)
+            plans.append(("stall", paired, int(rng.integers(3, max(4, 2 * path // 3))), reset_id))
             for kind in ("near_success", "random"):
                 reset_id += 1
                 plans.append((kind, (rng.uniform(0.1, 0.4, size=2), rng.uniform(0.6, 0.9, size=2)), None, reset_id))

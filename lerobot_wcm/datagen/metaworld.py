@@ -1,0 +1,445 @@
+"""Deterministic MetaWorld episodes for critic training and benchmarking, written as a LeRobotDataset v3.
+
+For every task, `episodes_per_kind` episodes of each kind in `EPISODE_KINDS` (DESIGN §5):
+
+- ``success``: the task's scripted policy (``metaworld.policies``).
+- ``near_success``: the scripted policy steered to a perturbed object/goal position, so the hand
+  approaches the scene but misses.
+- ``random``: piecewise-constant random end-effector and gripper actions.
+- ``stall``: the scripted policy from the same reset state as a ``success`` episode (same
+  ``reset_id``), frozen with a little jitter from a random step on.
+
+The success column comes from the environment (``info["success"]``) only. An episode ends on its
+first success frame or after ``max_steps`` frames. ``near_success`` and ``stall`` attempts are first
+run without rendering (cheap) and re-drawn, up to a few times, while they would succeed; the chosen
+attempt is then replayed with rendering. MuJoCo is deterministic, so the replay has the same outcome.
+Every random draw is seeded from (seed, reset_id, kind, attempt), so the dataset does not depend
+on `num_workers` or on which process simulated which episode.
+
+Frame t holds o_t (image and proprioception), the action a_t taken from it, and
+``next.success`` = the environment's success flag after a_t. The dataset fps is 80, MetaWorld's
+control rate (frame_skip 5 x 2.5 ms) and the fps of LeRobot's own MetaWorld env, so that timestamps
+are physical seconds. The camera image follows LeRobot's MetaWorld env: ``corner2`` is moved closer
+and the upside-down ``corner*`` cameras are rotated by 180 degrees.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import itertools
+import json
+import logging
+import multiprocessing
+import os
+import warnings
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_wcm.constants import EPISODE_KINDS
+from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
+
+logger = logging.getLogger(__name__)
+
+FPS = 80
+# Cameras of MetaWorld's shared scene (metaworld/assets/objects/assets/xyz_base.xml).
+CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
+# near_success / stall attempts drawn before giving up and keeping one that succeeds.
+MAX_ATTEMPTS = 5
+# near_success: distance (m) by which the object and goal positions the policy reads are shifted.
+# Below ~4 cm the scripted policies still succeed most of the time; above ~10 cm the hand no
+# longer gets near the object. Each redraw widens the range by half (large buttons, handles and
+# doors still succeed at 10 cm).
+NEAR_OFFSET_RANGE = (0.05, 0.10)
+# stall: the freeze step is drawn in this fraction of the paired success episode's length.
+STALL_FREEZE_RANGE = (0.2, 0.8)
+STALL_JITTER = 0.05  # action units; 0.05 moves the hand by about 0.5 mm per step
+# Policy class names that do not follow "Sawyer<CamelTaskName>Policy".
+_POLICY_NAME_OVERRIDES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
+
+# Separate random streams for reset states and actors (numpy seed lists that differ only by
+# trailing zeros give the same stream, so a tag goes first).
+_RESET_STREAM, _ACTOR_STREAM = 1, 2
+
+Actor = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class MetaWorldGenConfig:
+    """What to generate. The same config and seed always give the same dataset."""
+
+    output_dir: Path
+    # MetaWorld v3 task names (see `valid_tasks()`).
+    tasks: list[str] = field(default_factory=lambda: ["drawer-open-v3", "button-press-v3", "door-open-v3"])
+    # Episodes of each kind per task. DESIGN §5: about 150 per kind avoids critics memorising
+    # each configuration's outcome; the default is sized for a demo of a few minutes.
+    episodes_per_kind: int = 10
+    image_size: int = 64
+    # One of CAMERAS. corner2 is the view of LeRobot's MetaWorld env.
+    camera: str = "corner2"
+    seed: int = 0
+    # Frames per episode at most; failures run to it. Scripted successes take 55-120 frames on
+    # the default tasks.
+    max_steps: int = 150
+    repo_id: str = "local/wcm_metaworld"
+    # Processes that simulate and render while the main process writes; 0 = all in-process.
+    # The output does not depend on it.
+    num_workers: int = 0
+
+
+@dataclass
+class _Rollout:
+    states: list[np.ndarray]
+    actions: list[np.ndarray]
+    images: list[np.ndarray]
+    successes: list[bool]
+
+    @property
+    def success(self) -> bool:
+        return bool(self.successes) and self.successes[-1]
+
+
+def valid_tasks() -> list[str]:
+    """MetaWorld v3 task names that have a scripted policy."""
+    from metaworld import policies
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return [t for t in ALL_V3_ENVIRONMENTS if hasattr(policies, _policy_class_name(t))]
+
+
+def task_instruction(task: str) -> str:
+    """Natural-language instruction for a task: LeRobot's MetaWorld wording, else from the name."""
+    import importlib.resources
+
+    # Same strings as LeRobot's MetaWorld env, so that evaluation there sees the training text.
+    table = importlib.resources.files("lerobot") / "envs" / "metaworld_config.json"
+    try:
+        descriptions = json.loads(table.read_text())["TASK_DESCRIPTIONS"]
+    except (OSError, KeyError, ValueError):
+        descriptions = {}
+    if task in descriptions:
+        return descriptions[task]
+    return task.removesuffix("-v3").replace("-", " ").capitalize()
+
+
+def _policy_class_name(task: str) -> str:
+    camel = "".join(part.capitalize() for part in task.split("-"))
+    return _POLICY_NAME_OVERRIDES.get(task, f"Sawyer{camel}Policy")
+
+
+def _make_env(task: str, camera: str, size: int) -> Any:
+    """A goal-observable MetaWorld env whose reset state we set ourselves, with cheap rendering."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must precede the first mujoco import
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
+    # What metaworld's goal-observable wrapper does, minus its global-RNG reset: the scripted
+    # policies of goal-directed tasks read the goal from the observation.
+    env._partially_observable = False
+    del env.sawyer_observation_space  # cached property that depends on _partially_observable
+    env._set_task_called = True
+    env._freeze_rand_vec = True  # reset() uses _last_rand_vec, which we draw per reset_id
+    # Shadows and multisampling make offscreen rendering about 6x slower on Mesa, and the
+    # reflection pass costs another ~40% while changing no pixel of the default views.
+    env.model.vis.quality.shadowsize = 0
+    env.model.vis.quality.offsamples = 0
+    env.model.light_castshadow[:] = 0
+    env.model.mat_reflectance[:] = 0
+    if camera == "corner2":
+        env.model.cam_pos[2] = [0.75, 0.075, 0.7]  # LeRobot's MetaWorld env view
+    return env
+
+
+def _draw_reset(env: Any, rng: np.random.Generator) -> np.ndarray:
+    """Let the env draw a reset state from `rng`; return its random vector (object/goal positions)."""
+    # Some envs (reach, push, pick-place...) re-draw in reset_model until object and goal are far
+    # enough apart; with a frozen vector drawn by us, an invalid one would loop forever.
+    env._freeze_rand_vec, env.seeded_rand_vec, env.np_random = False, True, rng
+    env.reset()
+    env._freeze_rand_vec = True
+    return env._last_rand_vec.copy()
+
+
+def _reset(env: Any, rand_vec: np.ndarray, max_steps: int) -> np.ndarray:
+    env._last_rand_vec = np.array(rand_vec, dtype=np.float64)
+    env.max_path_length = max_steps
+    obs, _ = env.reset()
+    return obs
+
+
+def _render(env: Any, camera: str) -> np.ndarray:
+    img = env.render()
+    if camera.startswith("corner"):
+        img = img[::-1, ::-1]  # these cameras are defined upside down (LeRobot flips corner2 too)
+    return np.ascontiguousarray(img)
+
+
+def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, camera: str | None) -> _Rollout:
+    """Run `actor` from `obs` until the first env success or `max_steps`; render if `camera`."""
+    out = _Rollout([], [], [], [])
+    for _ in range(max_steps):
+        if camera is not None:
+            out.images.append(_render(env, camera))
+        # The 39-D observation repeats the previous frame at 18:36; keep only the current hand state.
+        out.states.append(obs[:4].astype(np.float32))
+        action = np.clip(actor(obs), -1.0, 1.0).astype(np.float32)
+        obs, _, _, _, info = env.step(action)
+        out.actions.append(action)
+        out.successes.append(bool(info["success"]))
+        if out.successes[-1]:
+            break
+    return out
+
+
+# ── Actors. Each is built from its own generator, so that a replay repeats it exactly. ──
+
+
+def _scripted(policy: Any) -> Actor:
+    return policy.get_action
+
+
+def _near_success(policy: Any, rng: np.random.Generator, attempt: int) -> Actor:
+    direction = rng.normal(size=3)
+    scale = 1.0 + 0.5 * attempt
+    offset = scale * rng.uniform(*NEAR_OFFSET_RANGE) * direction / np.linalg.norm(direction)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        seen = obs.copy()
+        seen[4:7] += offset  # first object (handle, button, puck...): where the policy grasps
+        seen[36:39] += offset  # goal position
+        return policy.get_action(seen)
+
+    return act
+
+
+def _random(rng: np.random.Generator) -> Actor:
+    state = {"left": 0, "action": np.zeros(4)}
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        # Hold each random action for 5-15 steps: smooth motion, like a (bad) controller.
+        if state["left"] == 0:
+            state["action"] = rng.uniform(-1.0, 1.0, size=4)
+            state["left"] = int(rng.integers(5, 16))
+        state["left"] -= 1
+        return state["action"]
+
+    return act
+
+
+def _stall(policy: Any, rng: np.random.Generator, success_len: int) -> Actor:
+    lo, hi = STALL_FREEZE_RANGE
+    freeze_at = int(rng.integers(max(1, int(lo * success_len)), max(2, int(hi * success_len))))
+    state = {"t": 0, "grip": 0.0}
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        state["t"] += 1
+        if state["t"] <= freeze_at:
+            action = policy.get_action(obs)
+            state["grip"] = float(action[3])
+            return action
+        # Hold still, keeping the gripper command so a grasped object is not dropped.
+        return np.append(rng.normal(0.0, STALL_JITTER, size=3), state["grip"])
+
+    return act
+
+
+def _validate(cfg: MetaWorldGenConfig) -> None:
+    try:
+        valid = valid_tasks()
+    except ImportError as e:
+        raise ImportError(
+            "The MetaWorld generator needs `pip install metaworld==3.0.0 mujoco==3.3.7` "
+            "(mujoco 4 breaks metaworld 3.0.0) and an EGL/Mesa OpenGL for offscreen rendering."
+        ) from e
+    unknown = [t for t in cfg.tasks if t not in valid]
+    if unknown:
+        raise ValueError(f"Unknown MetaWorld task(s) {unknown}. Valid tasks: {', '.join(valid)}")
+    if cfg.camera not in CAMERAS:
+        raise ValueError(f"Unknown MetaWorld camera {cfg.camera!r}. Valid cameras: {', '.join(CAMERAS)}")
+    if (
+        not cfg.tasks
+        or cfg.episodes_per_kind < 1
+        or cfg.max_steps < 2
+        or cfg.image_size < 8
+        or cfg.num_workers < 0
+    ):
+        raise ValueError(
+            "Need at least one task, episodes_per_kind >= 1, max_steps >= 2, image_size >= 8 and "
+            f"num_workers >= 0; got {cfg}"
+        )
+
+
+def _episode(
+    env: Any,
+    cfg: MetaWorldGenConfig,
+    rand_vec: np.ndarray,
+    make_actor: Callable,
+    seed: list[int],
+    attempts: int,
+) -> _Rollout:
+    """Render an episode from `rand_vec`; with `attempts` > 1, first redraw actors that would succeed.
+
+    `make_actor(rng, attempt)` builds the actor. Attempts are tried without rendering (about 20x
+    cheaper); the last one is kept regardless.
+    """
+    for attempt in range(attempts):
+        if attempt == attempts - 1:
+            break
+        actor = make_actor(np.random.default_rng([*seed, attempt]), attempt)
+        if not _rollout(env, _reset(env, rand_vec, cfg.max_steps), actor, cfg.max_steps, None).success:
+            break
+    actor = make_actor(np.random.default_rng([*seed, attempt]), attempt)
+    return _rollout(env, _reset(env, rand_vec, cfg.max_steps), actor, cfg.max_steps, cfg.camera)
+
+
+# The env of the current task in this process. Only one is kept: closing an env whose GL
+# context is not the current one fails, and groups come ordered by task anyway.
+_ENV: dict[tuple[str, str, int], Any] = {}
+
+
+def _get_env(task: str, camera: str, size: int) -> Any:
+    if (task, camera, size) not in _ENV:
+        _close_envs()
+        env = _ENV[(task, camera, size)] = _make_env(task, camera, size)
+        env.render()  # creates the GL context, and with the first one mujoco's atexit eglTerminate
+        # Close our contexts at exit before that eglTerminate runs (atexit is last in, first out).
+        atexit.unregister(_close_envs)
+        atexit.register(_close_envs)
+    return _ENV[(task, camera, size)]
+
+
+def _close_envs() -> None:
+    while _ENV:
+        _ENV.popitem()[1].close()
+
+
+def _generate_group(
+    cfg: MetaWorldGenConfig, task: str, first_reset_id: int
+) -> list[tuple[str, int, list, _Rollout]]:
+    """One episode of each kind for `task`: (kind, reset_id, rand_vec, rollout), in writing order.
+
+    A group depends only on its arguments, so groups can run in any process and order.
+    """
+    from metaworld import policies
+
+    with warnings.catch_warnings():
+        # The scripted policies warn on every step that their gains exceed the action range.
+        warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+        env = _get_env(task, cfg.camera, cfg.image_size)
+        policy = getattr(policies, _policy_class_name(task))()
+        rand_vecs = [
+            _draw_reset(env, np.random.default_rng([cfg.seed, _RESET_STREAM, first_reset_id + i]))
+            for i in range(3)
+        ]
+
+        out = []
+
+        def run(kind: str, i: int, make_actor: Callable) -> _Rollout:
+            k = EPISODE_KINDS.index(kind)
+            attempts = MAX_ATTEMPTS if kind in ("near_success", "stall") else 1
+            seed = [cfg.seed, _ACTOR_STREAM, first_reset_id + i, k]
+            ep = _episode(env, cfg, rand_vecs[i], make_actor, seed, attempts)
+            out.append((kind, first_reset_id + i, rand_vecs[i].tolist(), ep))
+            return ep
+
+        success = run("success", 0, lambda rng, attempt: _scripted(policy))
+        n = len(success.actions)  # a failed success ran to max_steps: stall somewhere in it
+        run("stall", 0, lambda rng, attempt: _stall(policy, rng, n))  # same reset state as the success
+        run("near_success", 1, lambda rng, attempt: _near_success(policy, rng, attempt))
+        run("random", 2, lambda rng, attempt: _random(rng))
+    return out
+
+
+def generate(cfg: MetaWorldGenConfig) -> Path:
+    """Generate the episodes of `cfg` and write them atomically to `cfg.output_dir`; return it."""
+    _validate(cfg)
+    import datasets
+
+    image_key = f"observation.images.{cfg.camera}"
+    features = episode_features({image_key: (cfg.image_size, cfg.image_size)}, state_dim=4, action_dim=4)
+    total = len(cfg.tasks) * len(EPISODE_KINDS) * cfg.episodes_per_kind
+    # _episodes() fills in the per-task counts and reset states while the episodes are written.
+    meta = {
+        "generator": "metaworld",
+        "config": {**asdict(cfg), "output_dir": str(cfg.output_dir)},
+        "fps": FPS,
+    }
+    bars_were_on = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()  # one "Map" bar per saved episode would drown the episode bar
+    try:
+        with contextlib.closing(_episodes(cfg, image_key, meta)) as episodes:
+            return write_dataset(cfg.output_dir, cfg.repo_id, FPS, features, episodes, total, meta)
+    finally:
+        _close_envs()
+        if bars_were_on:
+            datasets.enable_progress_bars()
+
+
+def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[Episode]:
+    """All episodes in writing order; records reset states and per-task counts in `meta`."""
+    # Three reset states per group (success+stall, near_success, random), numbered in order.
+    groups = [
+        (cfg, task, 3 * (t * cfg.episodes_per_kind + i))
+        for t, task in enumerate(cfg.tasks)
+        for i in range(cfg.episodes_per_kind)
+    ]
+    counts = {t: {k: {"episodes": 0, "env_successes": 0} for k in EPISODE_KINDS} for t in cfg.tasks}
+    # The reset state of every reset_id, so that any episode can be replayed from its actions.
+    resets: list[dict] = []
+    meta.update(counts_per_task=counts, intended_success_failures=0, resets=resets)
+    results = _run_groups(cfg, groups)
+    try:
+        for (_, task, _), group in zip(groups, results, strict=True):
+            instruction = task_instruction(task)
+            for kind, reset_id, rand_vec, ep in group:
+                if kind != "stall":  # a stall reuses its success's reset state
+                    resets.append({"reset_id": reset_id, "task": task, "rand_vec": rand_vec})
+                counts[task][kind]["episodes"] += 1
+                counts[task][kind]["env_successes"] += int(ep.success)
+                meta["intended_success_failures"] += kind == "success" and not ep.success
+                yield Episode(
+                    task=instruction,
+                    kind=kind,
+                    reset_id=reset_id,
+                    images={image_key: np.stack(ep.images)},
+                    state=np.stack(ep.states),
+                    action=np.stack(ep.actions),
+                    success=np.array(ep.successes),
+                )
+    finally:
+        results.close()  # stops the workers early if writing failed
+    if meta["intended_success_failures"]:
+        logger.warning(
+            "%d intended-success episode(s) failed in the env; kept as failures (kind stays 'success').",
+            meta["intended_success_failures"],
+        )
+
+
+def _run_groups(cfg: MetaWorldGenConfig, groups: list[tuple]) -> Iterator[list]:
+    """Yield `_generate_group(*g)` for each group in order, in-process or in `cfg.num_workers` processes."""
+    if cfg.num_workers == 0:
+        for group in groups:
+            yield _generate_group(*group)
+        return
+    # Spawned workers create their own GL contexts. As with any spawn pool, a script that calls
+    # generate() with num_workers > 0 needs an `if __name__ == "__main__":` guard.
+    ctx = multiprocessing.get_context("spawn")
+    executor = ProcessPoolExecutor(cfg.num_workers, mp_context=ctx)
+    todo = iter(groups)
+    try:
+        # A bounded window of submitted groups keeps memory flat when writing is the bottleneck.
+        pending = deque(
+            executor.submit(_generate_group, *g) for g in itertools.islice(todo, 2 * cfg.num_workers)
+        )
+        while pending:
+            result = pending.popleft().result()
+            pending.extend(executor.submit(_generate_group, *g) for g in itertools.islice(todo, 1))
+            yield result
+    finally:
+        executor.shutdown(cancel_futures=True)

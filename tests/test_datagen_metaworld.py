@@ -1,0 +1,158 @@
+"""The MetaWorld generator: episode mix, env-true success labels, reset pairing, determinism."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+import pandas as pd  # noqa: E402
+import pyarrow.parquet as pq  # noqa: E402
+
+from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, RESET_ID_KEY, SUCCESS_KEY  # noqa: E402
+from lerobot_wcm.datagen import metaworld as mw  # noqa: E402
+
+# button-press: the shortest scripted successes (56-65 steps), so a short max_steps still has them.
+TASK = "button-press-v3"
+IMAGE_KEY = "observation.images.corner2"
+
+
+def _cfg(output_dir: Path, **kw) -> mw.MetaWorldGenConfig:
+    defaults = dict(tasks=[TASK], episodes_per_kind=2, image_size=32, max_steps=80, seed=0)
+    return mw.MetaWorldGenConfig(output_dir=output_dir, **{**defaults, **kw})
+
+
+def _frames(root: Path) -> pd.DataFrame:
+    return pd.concat(pd.read_parquet(f) for f in sorted((root / "data").rglob("*.parquet")))
+
+
+def _episodes(df: pd.DataFrame) -> dict[int, pd.DataFrame]:
+    return {int(i): ep.sort_values("frame_index") for i, ep in df.groupby("episode_index")}
+
+
+def _col(ep: pd.DataFrame, key: str) -> np.ndarray:
+    """A column as [T, D] (LeRobot stores shape-[1] features as scalars)."""
+    return np.stack(ep[key].to_numpy()).reshape(len(ep), -1)
+
+
+def _kind(ep: pd.DataFrame) -> str:
+    return EPISODE_KINDS[int(_col(ep, EPISODE_KIND_KEY)[0, 0])]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return mw.generate(_cfg(tmp_path_factory.mktemp("mw") / "ds"))
+
+
+@pytest.fixture(scope="module")
+def episodes(dataset) -> dict[int, pd.DataFrame]:
+    return _episodes(_frames(dataset))
+
+
+def test_requested_mix_of_kinds(dataset, episodes):
+    kinds = [_kind(ep) for ep in episodes.values()]
+    assert sorted(kinds) == sorted(EPISODE_KINDS * 2)
+    for ep in episodes.values():  # the kind is written on every frame
+        assert len(np.unique(_col(ep, EPISODE_KIND_KEY))) == 1
+    meta = json.loads((dataset / "meta/wcm_generation.json").read_text())
+    assert {k: v["episodes"] for k, v in meta["counts_per_task"][TASK].items()} == dict.fromkeys(
+        EPISODE_KINDS, 2
+    )
+    assert meta["config"]["tasks"] == [TASK]
+
+
+def test_success_column_is_the_envs(dataset, episodes):
+    meta = json.loads((dataset / "meta/wcm_generation.json").read_text())
+    rand_vecs = {r["reset_id"]: r["rand_vec"] for r in meta["resets"]}
+    env = mw._make_env(TASK, "corner2", 32)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for ep in episodes.values():
+                success = _col(ep, SUCCESS_KEY)[:, 0]
+                # Only the last frame may be a success; a failure runs to max_steps.
+                assert not success[:-1].any()
+                assert success[-1] or len(ep) == 80
+                # Replaying the recorded actions from the recorded reset state gives the same
+                # states and the same success flags in the env.
+                obs = mw._reset(env, rand_vecs[int(_col(ep, RESET_ID_KEY)[0, 0])], 80)
+                for state, action, succ in zip(
+                    _col(ep, "observation.state"), _col(ep, "action"), success, strict=True
+                ):
+                    np.testing.assert_array_equal(obs[:4].astype(np.float32), state)
+                    obs, _, _, _, info = env.step(action)
+                    assert bool(info["success"]) == succ
+    finally:
+        env.close()
+    env_successes = dict.fromkeys(EPISODE_KINDS, 0)
+    for ep in episodes.values():
+        env_successes[_kind(ep)] += bool(_col(ep, SUCCESS_KEY)[-1, 0])
+    assert env_successes["success"] == 2  # the scripted policy solves button-press
+    assert env_successes["random"] == 0 and env_successes["stall"] == 0
+    assert {k: v["env_successes"] for k, v in meta["counts"].items()} == env_successes
+
+
+def test_stall_shares_reset_with_its_success(episodes):
+    by_reset: dict[int, list[pd.DataFrame]] = {}
+    for ep in episodes.values():
+        by_reset.setdefault(int(_col(ep, RESET_ID_KEY)[0, 0]), []).append(ep)
+    for eps in by_reset.values():
+        kinds = sorted(_kind(ep) for ep in eps)
+        # Either a success and its stall, or a single episode of another kind.
+        assert kinds == ["stall", "success"] or kinds in (["near_success"], ["random"])
+        if len(eps) == 2:  # same reset state: same first frame, and the stall stops moving
+            np.testing.assert_array_equal(
+                _col(eps[0], "observation.state")[0], _col(eps[1], "observation.state")[0]
+            )
+            assert eps[0][IMAGE_KEY].iloc[0]["bytes"] == eps[1][IMAGE_KEY].iloc[0]["bytes"]
+
+
+def test_features_and_lerobot_loading(dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    info = json.loads((dataset / "meta/info.json").read_text())
+    assert info["fps"] == mw.FPS
+    assert info["features"]["observation.state"]["shape"] == [4]  # hand xyz + gripper, current frame only
+    assert info["features"]["action"]["shape"] == [4]
+    assert info["features"][IMAGE_KEY]["shape"] == [32, 32, 3]
+    ds = LeRobotDataset("local/wcm_metaworld", root=dataset)
+    item = ds[0]
+    assert item[IMAGE_KEY].shape == (3, 32, 32)
+    assert item["observation.state"].shape == (4,)
+    assert item["task"] == mw.task_instruction(TASK) == "Press a button"
+
+
+def test_deterministic_and_independent_of_workers(tmp_path):
+    tiny = dict(episodes_per_kind=1, max_steps=30)
+    a = mw.generate(_cfg(tmp_path / "a", **tiny))
+    b = mw.generate(_cfg(tmp_path / "b", num_workers=1, **tiny))
+    c = mw.generate(_cfg(tmp_path / "c", seed=1, **tiny))
+
+    def tables(root):
+        return [pq.read_table(f) for f in sorted((root / "data").rglob("*.parquet"))]
+
+    assert all(x.equals(y) for x, y in zip(tables(a), tables(b), strict=True))
+    assert not _frames(a)["observation.state"].equals(_frames(c)["observation.state"])
+
+
+def test_unknown_task_raises_before_writing(tmp_path):
+    with pytest.raises(ValueError, match="drawer-open-v3"):  # the message lists the valid names
+        mw.generate(_cfg(tmp_path / "out", tasks=[TASK, "drawer-opne-v3"]))
+    assert not (tmp_path / "out").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_dir_is_refused(tmp_path):
+    (tmp_path / "out").mkdir()
+    with pytest.raises(FileExistsError):
+        mw.generate(_cfg(tmp_path / "out"))
+
+
+def test_task_instruction_fallback():
+    assert mw.task_instruction("drawer-open-v3") == "Open a drawer"
+    assert mw.task_instruction("my-new-task-v3") == "My new task"
