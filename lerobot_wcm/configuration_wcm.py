@@ -31,6 +31,10 @@ class WCMConfig(RewardModelConfig):
     # --- History ---
     # K: frames the critic reads (o_{t-K+1..t}). The paper found 3 best (second-order dynamics).
     n_obs_steps: int = 3
+    # L: consecutive target frames per training sample. Each frame of a chunk is decoded and
+    # encoded once and serves as the last frame of its own K-window, instead of K+1 frames
+    # decoded per window; 1 is the plain per-window sample.
+    chunk_size: int = 8
 
     # --- Observation encoder (each frame on its own -> z in R^dim_model) ---
     # "cnn" or "vit": small encoders trained from scratch (fast on a CPU); "hf": any Hugging Face
@@ -107,6 +111,8 @@ class WCMConfig(RewardModelConfig):
         super().__post_init__()
         if self.n_obs_steps < 1:
             raise ValueError(f"n_obs_steps (K) must be >= 1, got {self.n_obs_steps}")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size (L) must be >= 1, got {self.chunk_size}")
         if self.vision_encoder not in VISION_ENCODERS:
             raise ValueError(f"vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
         if self.vision_encoder == "hf" and not self.vision_pretrained_name:
@@ -118,15 +124,16 @@ class WCMConfig(RewardModelConfig):
         if self.lambda_pred < 0 or self.eta_sigreg < 0:
             raise ValueError("lambda_pred and eta_sigreg must be >= 0")
 
-    # Delta indices: K frames of history plus the next frame (the world head's target), and the
-    # actions a_{t-K+1..t}. LeRobot pads across episode boundaries and marks it in *_is_pad.
+    # Delta indices of a training chunk: K-1 frames of history, the L targets t..t+L-1, and
+    # t+L (the last target's successor, the world head's target); one action per frame but the
+    # last. LeRobot pads across episode boundaries and marks it in *_is_pad.
     @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(1 - self.n_obs_steps, 2))
+        return list(range(1 - self.n_obs_steps, self.chunk_size + 1))
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(1 - self.n_obs_steps, 1))
+        return list(range(1 - self.n_obs_steps, self.chunk_size))
 
     @property
     def reward_delta_indices(self) -> None:
@@ -142,6 +149,11 @@ class WCMConfig(RewardModelConfig):
     def state_key(self) -> str | None:
         key = "observation.state"
         return key if self.use_state and key in self.input_features else None
+
+    @property
+    def observation_keys(self) -> list[str]:
+        """Every per-frame input the critic reads: the cameras, then the state."""
+        return self.camera_keys + ([self.state_key] if self.state_key else [])
 
     @property
     def action_dim(self) -> int:

@@ -43,11 +43,11 @@ class DemoConfig:
 
     @property
     def n_episodes_per_kind(self) -> int:
-        return self.episodes_per_kind or (16 if self.quick else 60)
+        return self.episodes_per_kind or (12 if self.quick else 50)
 
     @property
     def n_steps(self) -> int:
-        return self.steps or (300 if self.quick else 2000)
+        return self.steps or (200 if self.quick else 1000)
 
 
 def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:

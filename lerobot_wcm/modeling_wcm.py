@@ -1,14 +1,17 @@
 """The World Critic Model and its LeRobot reward-model wrapper.
 
 WCM reads the last K frames o_{t-K+1..t} and the instruction. Each frame is encoded on its own
-(z), conditioned on the instruction, and a causal transformer trunk gives h at every position.
-The value head reads h only, so V never depends on the action; the world head predicts the next
-latent from h and the action as a gated-FiLM residual, z_{t+1} = z_t + Δ(h_t, a_t).
+(z) and conditioned on the instruction; a causal transformer trunk over the K-window gives h, and
+the value head reads h at the window's last position only, so V never depends on the action. The
+world head predicts the next latent from h and the action as a gated-FiLM residual,
+z_{t+1} = z_t + Δ(h_t, a_t).
 
-Positions inside a window are counted from the first frame that exists (padding at an episode
-start is masked out of the attention), so the output at position j is always "the value given
-the j+1 most recent frames". Training applies the losses at every valid position; inference
-reads the last one.
+Training samples are chunks: K-1 frames of history, L = chunk_size consecutive target frames
+and one more frame (the last target's successor). Every frame of the chunk is encoded once, the
+latents are unfolded into one K-window per target, and the losses apply at every target that
+exists. Each target's value therefore equals what the critic computes on that frame's own
+K-window at inference; `tests/test_chunked.py` checks this. Positions inside a window are counted
+from the first frame that exists (padding at an episode start is masked out of the attention).
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot.rewards.pretrained import PreTrainedRewardModel
@@ -36,13 +38,13 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class WCMOutput:
-    """Everything one forward pass computes. Shapes: B samples, K history positions, D latent."""
+    """One forward pass over T frames, i.e. W = T - K + 1 windows. B samples, D latent size."""
 
-    value: Tensor  # [B, K]; value[:, -1] is V_t
-    h: Tensor  # [B, K, D] trunk outputs
-    z: Tensor  # [B, K, D] frame latents of the history
-    z_pred: Tensor | None = None  # [B, K, D] predicted next latents (needs actions)
-    z_target: Tensor | None = None  # [B, K, D] encoded next frames, detached (needs the next frame)
+    value: Tensor  # [B, W]; value[:, w] is V of the window ending at frame K-1+w
+    h: Tensor  # [B, W, D] trunk output at each window's last position
+    z: Tensor  # [B, T, D] frame latents
+    z_pred: Tensor | None = None  # [B, W-1, D] predicted next latents (needs actions)
+    z_target: Tensor | None = None  # [B, W-1, D] encoded next frames, detached
     loss: Tensor | None = None
     loss_value: Tensor | None = None
     loss_pred: Tensor | None = None
@@ -119,19 +121,28 @@ class WorldCriticModel(nn.Module):
         )
         self.sigreg = SIGReg(config.sigreg_num_directions, config.sigreg_num_knots, config.sigreg_t_max)
 
-    def run_trunk(self, z: Tensor, valid: Tensor, tasks: list[str]) -> Tensor:
-        """h [B, K, D] from history latents z [B, K, D] and their validity mask [B, K]."""
-        b, k, _ = z.shape
-        positions = (valid.long().cumsum(1) - 1).clamp(min=0)
-        x = self.language(z, tasks) + self.pos_embedding(positions)
+    def encode(self, obs: dict[str, Tensor], tasks: list[str]) -> tuple[Tensor, Tensor]:
+        """Frame latents z [B, T, D] and their language-conditioned version, frame by frame."""
+        z = self.obs_encoder(obs)
+        return z, self.language(z, tasks)
+
+    def trunk_windows(self, x: Tensor, valid: Tensor) -> Tensor:
+        """h at the last position of every K-window of x [B, T, D]: [B, W, D]."""
+        k = self.config.n_obs_steps
+        b, t, d = x.shape
+        xw = x.unfold(1, k, 1).permute(0, 1, 3, 2).reshape(-1, k, d)  # [B*W, K, D]
+        vw = valid.unfold(1, k, 1).reshape(-1, k)  # [B*W, K]
+        positions = (vw.long().cumsum(1) - 1).clamp(min=0)
+        xw = xw + self.pos_embedding(positions)
         # Causal attention over frames that exist; a padded query still sees itself so that no
-        # row is fully masked (its outputs are never used in a loss or a value).
-        causal = torch.ones(k, k, dtype=torch.bool, device=z.device).tril()
-        eye = torch.eye(k, dtype=torch.bool, device=z.device)
-        allowed = causal & (valid[:, None, :] | eye)  # [B, K(query), K(key)]
-        attn_mask = torch.zeros(allowed.shape, dtype=x.dtype, device=z.device).masked_fill(~allowed, float("-inf"))
+        # row is fully masked (its output is never used in a loss or a value).
+        causal = torch.ones(k, k, dtype=torch.bool, device=x.device).tril()
+        eye = torch.eye(k, dtype=torch.bool, device=x.device)
+        allowed = causal & (vw[:, None, :] | eye)  # [B*W, K(query), K(key)]
+        attn_mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill(~allowed, float("-inf"))
         attn_mask = attn_mask.repeat_interleave(self.config.n_heads, dim=0)
-        return self.trunk_norm(self.trunk(x, mask=attn_mask))
+        h = self.trunk_norm(self.trunk(xw, mask=attn_mask))[:, -1]
+        return h.view(b, t - k + 1, d)
 
     def forward(
         self,
@@ -143,45 +154,44 @@ class WorldCriticModel(nn.Module):
         returns: Tensor | None = None,
         sigreg_seed: int = 0,
     ) -> WCMOutput:
-        """Run the critic on windows of K (history) or K+1 (history + next frame) frames.
+        """Run the critic on every K-window of T >= K frames.
 
         Args:
-            obs: observation tensors shaped [B, T, ...] with T in {K, K+1}.
+            obs: observation tensors shaped [B, T, ...].
             tasks: one instruction per sample.
             valid: [B, T] bool, False where LeRobot padded across an episode boundary.
-            action: [B, K, A] actions a_{t-K+1..t} (needed for the world head).
-            action_valid: [B, K] bool.
-            returns: [B, K] normalised returns at the history positions; with it, losses are computed.
+            action: [B, >=T-1, A] actions aligned with the frames (a_f taken at frame f); the
+                world head predicts frame f+1 for the last frame f of every window but the last.
+            action_valid: [B, >=T-1] bool.
+            returns: [B, W] normalised returns of the windows' last frames; with it, losses are computed.
         """
         k = self.config.n_obs_steps
-        z_all = self.obs_encoder(obs)
-        z, h_valid = z_all[:, :k], valid[:, :k]
-        h = self.run_trunk(z, h_valid, tasks)
+        z, x = self.encode(obs, tasks)
+        t = z.shape[1]
+        h = self.trunk_windows(x, valid)
         out = WCMOutput(value=self.value_head(h).squeeze(-1), h=h, z=z)
-
-        if action is not None:
-            out.z_pred = self.world_head(z, h, action)
-        has_next = z_all.shape[1] == k + 1
-        if has_next:
-            out.z_target = z_all[:, 1:].detach()
+        last = slice(k - 1, t - 1)  # last frames of the windows that have a successor in the batch
+        if action is not None and t > k:
+            out.z_pred = self.world_head(z[:, last], h[:, :-1], action[:, last])
+            out.z_target = z[:, k:].detach()
         if returns is None:
             return out
 
-        out.loss_value = _masked_mean((out.value - returns).square(), h_valid)
+        value_valid = valid[:, k - 1 :]
+        out.loss_value = _masked_mean((out.value - returns).square(), value_valid)
         loss = out.loss_value
         if self.config.lambda_pred > 0:
-            if out.z_pred is None or out.z_target is None:
+            if out.z_pred is None:
                 raise ValueError("lambda_pred > 0 needs the actions and the next frame in the batch.")
-            pred_valid = h_valid & valid[:, 1:]
+            pred_valid = valid[:, last] & valid[:, k:]
             if action_valid is not None:
-                pred_valid = pred_valid & action_valid
-            per_pos = (out.z_pred - out.z_target).square().mean(-1)
-            out.loss_pred = _masked_mean(per_pos, pred_valid)
+                pred_valid = pred_valid & action_valid[:, last]
+            out.loss_pred = _masked_mean((out.z_pred - out.z_target).square().mean(-1), pred_valid)
             loss = loss + self.config.lambda_pred * out.loss_pred
         if self.config.eta_sigreg > 0:
-            target = z if self.config.sigreg_on == "z" else h
+            target, mask = (z, valid) if self.config.sigreg_on == "z" else (h, value_valid)
             gen = torch.Generator(device=target.device).manual_seed(sigreg_seed)
-            out.loss_sigreg = self.sigreg(target.transpose(0, 1), h_valid.transpose(0, 1), generator=gen)
+            out.loss_sigreg = self.sigreg(target.transpose(0, 1), mask.transpose(0, 1), generator=gen)
             loss = loss + self.config.eta_sigreg * out.loss_sigreg
         out.loss = loss
         return out
@@ -211,32 +221,29 @@ class WCMRewardModel(PreTrainedRewardModel):
         self.register_buffer("_return_ab", table, persistent=False)
 
     # ---- batch plumbing -------------------------------------------------------------------
-    def _obs_keys(self) -> list[str]:
-        keys = list(self.config.camera_keys)
-        if self.config.state_key is not None:
-            keys.append(self.config.state_key)
-        return keys
-
     def _prepare(self, batch: dict[str, Any]) -> tuple[dict[str, Tensor], list[str], Tensor]:
         """Observations with a time axis [B, T, ...], the task strings, and the validity mask."""
         k = self.config.n_obs_steps
         obs: dict[str, Tensor] = {}
-        for key in self._obs_keys():
+        for key in self.config.observation_keys:
             if key not in batch:
                 raise KeyError(
-                    f"Batch has no {key!r}; this critic reads {self._obs_keys()}. "
+                    f"Batch has no {key!r}; this critic reads {self.config.observation_keys}. "
                     "Check the dataset's features against the critic's config (input_features)."
                 )
             x = batch[key]
             feature_ndim = len(self.config.input_features[key].shape)
             if x.dim() == feature_ndim + 1:  # [B, ...]: one frame per sample
                 x = x.unsqueeze(1)
-            if x.dim() != feature_ndim + 2 or x.shape[1] not in (k, k + 1):
+            if x.dim() != feature_ndim + 2 or x.shape[1] < k:
                 raise ValueError(
-                    f"{key} has shape {tuple(x.shape)}; expected [B, K={k} or K+1, "
-                    f"*{tuple(self.config.input_features[key].shape)}] (history, optionally with the next frame)."
+                    f"{key} has shape {tuple(x.shape)}; expected [B, T >= K={k}, "
+                    f"*{tuple(self.config.input_features[key].shape)}] (frames oldest first)."
                 )
             obs[key] = x
+        lengths = {key: x.shape[1] for key, x in obs.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"Observation keys have different numbers of frames: {lengths}.")
         t = next(iter(obs.values())).shape[1]
         b = next(iter(obs.values())).shape[0]
         pad = next((batch[f"{key}_is_pad"] for key in obs if f"{key}_is_pad" in batch), None)
@@ -250,13 +257,13 @@ class WCMRewardModel(PreTrainedRewardModel):
             tasks = [tasks] * b
         return obs, list(tasks), valid
 
-    def history_returns(self, returns_t: Tensor, tasks: list[str]) -> Tensor:
-        """Normalised returns at the K history positions from G_t alone.
+    def window_returns(self, returns_t: Tensor, tasks: list[str], n_windows: int) -> Tensor:
+        """Normalised returns G_{t+n}, n = 0..W-1, of the windows' last frames, from G_t alone.
 
-        LeRobot windows only observation/action/reward keys, so `return` arrives for the current
-        frame. Every step before an episode's last has r = -1, hence G_{t-1} = -1 + γ G_t on the
-        raw scale: undo the normalisation, recurse n steps back in closed form, normalise again.
-        Positions that fall before the episode start are masked by the caller.
+        LeRobot windows only observation/action/reward keys, so `return` arrives for the sample's
+        own frame t. Every step before an episode's last has r = -1, hence G_{t+1} = (G_t + 1) / γ
+        on the raw scale wherever t+1 exists: undo the normalisation, step forward in closed form,
+        normalise again. Frames past the episode end are padding, masked by the caller.
         """
         rd = self.config.return_definition
         if rd is None:
@@ -268,26 +275,31 @@ class WCMRewardModel(PreTrainedRewardModel):
         if unknown:
             raise KeyError(f"Tasks {unknown} have no return constants; known: {rd.tasks}.")
         rows = torch.tensor([self._return_task_row[t] for t in tasks], device=returns_t.device)
-        a, b = self._return_ab[rows, 0], self._return_ab[rows, 1]
-        raw_t = (returns_t.double() - b.double()) / a.double()
-        k = self.config.n_obs_steps
-        n = torch.arange(k - 1, -1, -1, device=returns_t.device, dtype=torch.float64)  # steps back
+        a, b = self._return_ab[rows, 0].double(), self._return_ab[rows, 1].double()
+        raw_t = (returns_t.double() - b) / a
+        n = torch.arange(n_windows, device=returns_t.device, dtype=torch.float64)
         g = rd.gamma
-        discount = g**n
-        offset = n if g == 1.0 else (1 - discount) / (1 - g)
-        raw = discount * raw_t[:, None] - offset
-        return (a[:, None].double() * raw + b[:, None].double()).to(returns_t.dtype)
+        inv = g**-n
+        offset = n if g == 1.0 else (inv - 1) / (1 - g)
+        raw = inv * raw_t[:, None] + offset
+        return (a[:, None] * raw + b[:, None]).to(returns_t.dtype)
 
     def _run(self, batch: dict[str, Any], with_losses: bool) -> WCMOutput:
         obs, tasks, valid = self._prepare(batch)
-        action = batch.get("action")
+        # The value never reads the action, so inference ignores it (a dataset item's action is
+        # often for the current frame only).
+        action = batch.get("action") if with_losses else None
         action_valid = None
         if action is not None:
             if action.dim() == 2:
                 action = action.unsqueeze(1)
-            action = action[:, : self.config.n_obs_steps]
             if "action_is_pad" in batch:
-                action_valid = ~batch["action_is_pad"].bool()[:, : self.config.n_obs_steps]
+                action_valid = ~batch["action_is_pad"].bool()
+            if action.shape[1] < valid.shape[1] - 1:
+                raise ValueError(
+                    f"action has {action.shape[1]} steps for {valid.shape[1]} frames; expected one action per "
+                    "frame but the last (a_f taken at frame f)."
+                )
         returns = None
         if with_losses:
             if RETURN_KEY not in batch:
@@ -299,7 +311,7 @@ class WCMRewardModel(PreTrainedRewardModel):
             returns_t = batch[RETURN_KEY].reshape(-1).float()
             if not torch.isfinite(returns_t).all():
                 raise ValueError("The `return` column holds NaN or inf values; relabel the dataset.")
-            returns = self.history_returns(returns_t, tasks)
+            returns = self.window_returns(returns_t, tasks, valid.shape[1] - self.config.n_obs_steps + 1)
         seed = int(self._step.item())
         return self.model(obs, tasks, valid, action, action_valid, returns, sigreg_seed=seed)
 
@@ -320,8 +332,12 @@ class WCMRewardModel(PreTrainedRewardModel):
 
     @torch.no_grad()
     def compute_reward(self, batch: dict[str, Any]) -> Tensor:
-        """V_t for each sample (normalised return space, [-1, 1]), from its K-frame history."""
-        return self._run(batch, with_losses=False).value[:, -1]
+        """V_t for each sample (normalised return space, [-1, 1]) from its K-frame history.
+
+        t is the frame at position K-1 of the batch's frames: the last one of an inference
+        window of K frames, the sample's own frame in a training chunk.
+        """
+        return self._run(batch, with_losses=False).value[:, 0]
 
     def get_optim_params(self) -> Any:
         return [p for p in self.parameters() if p.requires_grad]

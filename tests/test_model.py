@@ -26,12 +26,13 @@ def make_critic(cameras=CAMS[:1], **kw) -> WCMRewardModel:
 
 
 def make_batch(critic: WCMRewardModel, b: int = 4, t: int | None = None, seed: int = 0) -> dict:
+    """A training chunk (K-1 history frames, L targets, one successor) or, with t, t frames."""
     g = torch.Generator().manual_seed(seed)
     k = critic.config.n_obs_steps
-    t = k + 1 if t is None else t
+    t = k + critic.config.chunk_size if t is None else t
     batch = {c: torch.rand(b, t, 3, 32, 32, generator=g) for c in critic.config.camera_keys}
     batch["observation.state"] = torch.randn(b, t, 4, generator=g)
-    batch["action"] = torch.randn(b, k, 2, generator=g)
+    batch["action"] = torch.randn(b, max(t - 1, 1), 2, generator=g)
     batch["task"] = [TASKS[i % 2] for i in range(b)]
     batch["return"] = torch.rand(b, generator=g) * 2 - 1
     return batch
@@ -42,10 +43,12 @@ def test_shapes_and_loss_terms(cameras):
     critic = make_critic(cameras)
     batch = make_batch(critic)
     obs, tasks, valid = critic._prepare(batch)
-    out = critic.model(obs, tasks, valid, batch["action"], returns=critic.history_returns(batch["return"], tasks))
-    k, d = 3, 32
-    assert out.value.shape == (4, k) and out.h.shape == (4, k, d) and out.z.shape == (4, k, d)
-    assert out.z_pred.shape == out.z_target.shape == (4, k, d)
+    k, n_chunk, d = 3, critic.config.chunk_size, 32
+    t, w = k + n_chunk, n_chunk + 1
+    out = critic.model(obs, tasks, valid, batch["action"], returns=critic.window_returns(batch["return"], tasks, w))
+    assert out.value.shape == (4, w) and out.h.shape == (4, w, d) and out.z.shape == (4, t, d)
+    assert out.z_pred.shape == out.z_target.shape == (4, w - 1, d)
+    assert torch.equal(out.z_target, out.z[:, k:])
     assert not out.z_target.requires_grad
     for term in (out.loss, out.loss_value, out.loss_pred, out.loss_sigreg):
         assert term.ndim == 0 and torch.isfinite(term)
@@ -62,8 +65,10 @@ def test_value_does_not_depend_on_the_action():
     out = critic.model(obs, tasks, valid, action)
     (grad,) = torch.autograd.grad(out.value.sum(), action, allow_unused=True)
     assert grad is None or torch.count_nonzero(grad) == 0
-    other = dict(batch, action=torch.randn_like(batch["action"]))
-    assert torch.equal(critic.compute_reward(batch), critic.compute_reward(other))
+    other = critic.model(obs, tasks, valid, torch.randn_like(action)).value
+    assert torch.equal(out.value, other)
+    # Inference ignores actions, including a dataset item's single current-frame action.
+    assert torch.equal(critic.compute_reward(batch), critic.compute_reward(dict(batch, action=batch["action"][:, 0])))
 
 
 def test_world_head_starts_at_identity_and_then_uses_the_action():
@@ -71,7 +76,8 @@ def test_world_head_starts_at_identity_and_then_uses_the_action():
     batch = make_batch(critic)
     obs, tasks, valid = critic._prepare(batch)
     out = critic.model(obs, tasks, valid, batch["action"])
-    assert torch.allclose(out.z_pred, out.z, atol=1e-6)
+    k = critic.config.n_obs_steps
+    assert torch.allclose(out.z_pred, out.z[:, k - 1 : -1], atol=1e-6)
     # A few optimisation steps move it away from identity, through the action.
     critic.train()
     opt = torch.optim.SGD(critic.parameters(), lr=0.1)
@@ -104,7 +110,7 @@ def test_sigreg_is_small_for_gaussians_and_large_for_collapse():
     assert torch.allclose(sigreg(x, mask, g1), sigreg(x_bad, mask_bad, g2), atol=1e-5)
 
 
-def test_padding_at_episode_start_is_ignored_and_positions_count_from_the_first_frame():
+def test_padding_at_episode_start_is_ignored():
     critic = make_critic()
     batch = make_batch(critic, b=2, t=3)
     # Episode start: only the last frame of the window exists.
@@ -115,32 +121,29 @@ def test_padding_at_episode_start_is_ignored_and_positions_count_from_the_first_
     noisy["observation.images.front"][:, :2] = torch.rand(2, 2, 3, 32, 32)
     noisy["observation.state"] = batch["observation.state"].clone()
     noisy["observation.state"][:, :2] = 100.0
-    v_padded = critic.compute_reward(padded)
-    assert torch.allclose(v_padded, critic.compute_reward(noisy), atol=1e-6)
-    # The same single frame placed first in a full window gives the same value at position 0.
-    shifted = {k: (v.flip(1) if torch.is_tensor(v) and v.dim() > 2 else v) for k, v in batch.items()}
-    obs, tasks, valid = critic._prepare(shifted)
-    first_position = critic.model(obs, tasks, valid).value[:, 0]
-    assert torch.allclose(v_padded, first_position, atol=1e-5)
+    assert torch.allclose(critic.compute_reward(padded), critic.compute_reward(noisy), atol=1e-6)
+    assert not torch.allclose(critic.compute_reward(padded), critic.compute_reward(batch), atol=1e-4)
 
 
-def test_history_returns_recurse_on_the_raw_scale():
-    critic = make_critic(return_definition=ReturnDefinition(gamma=0.5, c_fail={t: 10.0 for t in TASKS}, raw_min={t: -20.0 for t in TASKS}, raw_max={t: 0.0 for t in TASKS}))
-    rd = critic.config.return_definition
-    g_t = torch.tensor([-3.0, -10.0])
-    norm = torch.tensor(rd.normalize(g_t.numpy(), TASKS[0]), dtype=torch.float32)
-    hist = critic.history_returns(norm, TASKS[:1] * 2)
-    raw = torch.tensor(rd.denormalize(hist.numpy(), TASKS[0]))
-    # G_{t-1} = -1 + 0.5 G_t, G_{t-2} = -1 + 0.5 G_{t-1}
-    expected = torch.tensor([[-1 + 0.5 * (-1 + 0.5 * -3.0), -1 + 0.5 * -3.0, -3.0], [-1 + 0.5 * (-1 + 0.5 * -10), -1 + 0.5 * -10, -10.0]], dtype=torch.float64)
-    assert torch.allclose(raw, expected, atol=1e-5)
+def test_window_returns_step_forward_on_the_raw_scale():
+    from lerobot_wcm.returns import discounted_returns, episode_rewards
+
+    rd = ReturnDefinition(gamma=0.5, c_fail=dict.fromkeys(TASKS, 10.0), raw_min=dict.fromkeys(TASKS, -20.0), raw_max=dict.fromkeys(TASKS, 0.0))
+    critic = make_critic(return_definition=rd)
+    # A failure of 6 steps: G_1 .. G_5 must follow from G_1 alone.
+    g = discounted_returns(episode_rewards(6, success=False, c_fail=10.0), 0.5)
+    norm_t = torch.tensor([rd.normalize(g[1:2], TASKS[0])[0]] * 2, dtype=torch.float32)
+    windows = critic.window_returns(norm_t, TASKS[:1] * 2, n_windows=5)
+    raw = rd.denormalize(windows.numpy(), TASKS[0])
+    assert raw.shape == (2, 5)
+    assert torch.allclose(torch.tensor(raw[0]), torch.tensor(g[1:6]), atol=1e-4)
 
 
 def test_lambda_zero_and_single_frame_ablations():
     history = make_critic(lambda_pred=0.0)
     loss, logs = history.train().forward(make_batch(history))
     assert "loss_pred" not in logs and torch.isfinite(loss)
-    single = make_critic(n_obs_steps=1, lambda_pred=0.0)
+    single = make_critic(n_obs_steps=1, lambda_pred=0.0, chunk_size=1)
     batch = make_batch(single, t=1)
     assert single.config.observation_delta_indices == [0, 1] and single.config.action_delta_indices == [0]
     assert single.compute_reward(batch).shape == (4,)
@@ -153,9 +156,10 @@ def test_sigreg_placement_is_configurable():
         critic = make_critic(sigreg_on=target, lambda_pred=0.0)
         batch = make_batch(critic)
         obs, tasks, valid = critic._prepare(batch)
-        out = critic.model(obs, tasks, valid, returns=critic.history_returns(batch["return"], tasks), sigreg_seed=3)
-        x = out.z if target == "z" else out.h
-        expected = critic.model.sigreg(x.transpose(0, 1), valid[:, :3].T, torch.Generator().manual_seed(3))
+        w = valid.shape[1] - 2
+        out = critic.model(obs, tasks, valid, returns=critic.window_returns(batch["return"], tasks, w), sigreg_seed=3)
+        x, mask = (out.z, valid) if target == "z" else (out.h, valid[:, 2:])
+        expected = critic.model.sigreg(x.transpose(0, 1), mask.T, torch.Generator().manual_seed(3))
         assert torch.allclose(out.loss_sigreg, expected)
 
 
@@ -197,7 +201,8 @@ def test_vit_encoder_from_scratch_trains():
     ("mutate", "error", "match"),
     [
         (lambda b: b.pop("observation.images.front"), KeyError, "this critic reads"),
-        (lambda b: b.update({"observation.state": torch.zeros(4, 7, 4)}), ValueError, "expected"),
+        (lambda b: b.update({"observation.state": torch.zeros(4, 2, 4)}), ValueError, "expected"),
+        (lambda b: b.update({"action": torch.zeros(4, 2, 2)}), ValueError, "one action per frame"),
         (lambda b: b.pop("return"), KeyError, "label-returns"),
         (lambda b: b.update({"return": torch.full((4,), float("nan"))}), ValueError, "NaN"),
         (lambda b: b.update({"task": ["open the door"] * 4}), KeyError, "open the door"),

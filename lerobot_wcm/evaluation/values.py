@@ -20,8 +20,7 @@ if TYPE_CHECKING:
 
 def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:
     """Refuse a dataset that lacks what the critic reads or what evaluation needs."""
-    needed = list(critic.config.camera_keys) + ([critic.config.state_key] if critic.config.state_key else [])
-    missing = [k for k in needed if k not in features]
+    missing = [k for k in critic.config.observation_keys if k not in features]
     if missing:
         raise ValueError(
             f"The critic reads {missing}, which the dataset does not have (it has {sorted(features)}). "
@@ -34,8 +33,7 @@ def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:
 def history_timestamps(critic: WCMRewardModel, fps: float) -> dict[str, list[float]]:
     """delta_timestamps for the K history frames only (no next frame: evaluation needs no target)."""
     k = critic.config.n_obs_steps
-    keys = list(critic.config.camera_keys) + ([critic.config.state_key] if critic.config.state_key else [])
-    return {key: [i / fps for i in range(1 - k, 1)] for key in keys}
+    return {key: [i / fps for i in range(1 - k, 1)] for key in critic.config.observation_keys}
 
 
 @torch.no_grad()

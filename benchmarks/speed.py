@@ -1,0 +1,175 @@
+"""Speed of WCM training and inference, measured side by side in one run on this machine.
+
+    python benchmarks/speed.py [--quick] [--json PATH] [--compile]
+
+1. Training windows per second, data loading included. A training window is K frames of
+   history with a value target and a next-latent target (K+1 frames). Chunked samples
+   (chunk_size=8: each frame of the chunk decoded and encoded once) vs naive per-window samples
+   (chunk_size=1: K+1 frames decoded and encoded for each window), K=3, on a generated dataset.
+2. Per-step critic latency for control loops: the streaming critic (encodes one new frame per
+   env) vs naive re-encoding of K frames vs a single-frame critic, at batch 1 and 16.
+3. Peak memory (max RSS) of each measurement; every measurement runs in its own fresh process.
+
+The cached-latent vs image-input comparison (train_cached_vs_images) needs `cache-latents`,
+which is not implemented yet: it is reported as null.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+CRITIC = dict(text_encoder=None, device="cpu")
+
+
+def make_data(root: Path, episodes_per_kind: int, image_size: int) -> Path:
+    from lerobot_wcm.dataset_io import DatasetSource
+    from lerobot_wcm.datagen.toy import ToyGenConfig, generate
+    from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns
+
+    raw = generate(ToyGenConfig(output_dir=root / "raw", episodes_per_kind=episodes_per_kind, image_size=image_size))
+    return label_returns(LabelReturnsConfig(dataset=DatasetSource("bench/toy", str(raw)), output_dir=root / "labelled"))
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def train_rate(data: str, chunk_size: int, steps: int, batch_size: int) -> dict:
+    """Training windows per second, through LeRobotDataset + DataLoader as lerobot-train does."""
+    import torch
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.configuration_wcm import WCMConfig
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.processor_wcm import make_wcm_pre_post_processors
+
+    torch.manual_seed(0)
+    meta = LeRobotDatasetMetadata("bench", root=data)
+    cfg = WCMConfig(chunk_size=chunk_size, **CRITIC)
+    critic = WCMRewardModel(cfg, dataset_meta=meta).train()
+    pre, _ = make_wcm_pre_post_processors(cfg, dataset_stats=meta.stats)
+    ds = LeRobotDataset("bench", root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    loader = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True))
+    opt = torch.optim.AdamW(critic.parameters(), lr=1e-4)
+    k = cfg.n_obs_steps
+
+    def one_step() -> int:
+        batch = pre(next(loader))
+        loss, _ = critic.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        # Windows with both targets: the last frame and its successor exist.
+        valid = ~batch[f"{cfg.camera_keys[0]}_is_pad"]
+        return int((valid[:, k - 1 : -1] & valid[:, k:]).sum())
+
+    one_step()  # warm-up
+    start, windows = time.perf_counter(), 0
+    for _ in range(steps):
+        windows += one_step()
+    elapsed = time.perf_counter() - start
+    return {"windows_per_s": windows / elapsed, "s_per_step": elapsed / steps, "peak_mb": _peak_mb()}
+
+
+def latency(data: str, mode: str, n_envs: int, steps: int, compile: bool = False) -> dict:
+    """Mean seconds per control step for `n_envs` envs."""
+    import torch
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from lerobot_wcm.configuration_wcm import WCMConfig
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.streaming import StreamingCritic
+
+    torch.manual_seed(0)
+    meta = LeRobotDatasetMetadata("bench", root=data)
+    k = 1 if mode == "single_frame" else 3
+    critic = WCMRewardModel(WCMConfig(n_obs_steps=k, **CRITIC), dataset_meta=meta).eval()
+    cam, state = critic.config.camera_keys[0], critic.config.state_key
+    c, h, w = critic.config.input_features[cam].shape
+    s_dim = critic.config.input_features[state].shape[0]
+    task = meta.tasks.index[0]
+    frames = {cam: torch.rand(steps + 8, n_envs, c, h, w), state: torch.randn(steps + 8, n_envs, s_dim)}
+    stream = StreamingCritic(critic, num_envs=n_envs, compile=compile) if mode.startswith("streaming") else None
+
+    @torch.inference_mode()
+    def one(t: int) -> None:
+        if stream is not None:
+            stream.step({key: v[t] for key, v in frames.items()}, task)
+        else:  # recompute from the last k frames, re-encoding all of them
+            idx = torch.arange(max(t - k + 1, 0), t + 1)
+            idx = torch.cat([idx[:1].repeat(k - len(idx)), idx])
+            critic.compute_reward({key: v[idx].transpose(0, 1) for key, v in frames.items()} | {"task": [task] * n_envs})
+
+    for t in range(8):
+        one(t)  # warm-up (and compilation)
+    start = time.perf_counter()
+    for t in range(8, steps + 8):
+        one(t)
+    return {"s_per_step": (time.perf_counter() - start) / steps, "peak_mb": _peak_mb()}
+
+
+def isolated(fn, *args) -> dict:
+    """Run one measurement in a fresh process, so that its peak memory is its own."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer steps (finishes within 5 minutes)")
+    parser.add_argument("--json", type=Path, help="write the headline ratios and raw figures here")
+    parser.add_argument("--compile", action="store_true", help="also measure torch.compile for the streaming critic")
+    args = parser.parse_args()
+    train_steps, latency_steps = (15, 30) if args.quick else (60, 200)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        print("Generating and labelling the benchmark dataset (64 px toy task) ...", flush=True)
+        data = str(make_data(Path(tmp), episodes_per_kind=6 if args.quick else 12, image_size=64))
+        raw: dict[str, dict] = {}
+        for name, chunk in (("train_naive", 1), ("train_chunked", 8)):
+            print(f"Training rate: {name} ...", flush=True)
+            raw[name] = isolated(train_rate, data, chunk, train_steps, 32)
+        modes = ["streaming", "naive", "single_frame"] + (["streaming_compiled"] if args.compile else [])
+        for n_envs in (1, 16):
+            for mode in modes:
+                print(f"Latency: {mode}, {n_envs} env(s) ...", flush=True)
+                raw[f"latency_{mode}_b{n_envs}"] = isolated(latency, data, mode, n_envs, latency_steps, mode.endswith("compiled"))
+
+    ratios = {
+        "train_chunked_vs_naive": raw["train_chunked"]["windows_per_s"] / raw["train_naive"]["windows_per_s"],
+        "train_cached_vs_images": None,  # needs cache-latents (not implemented yet)
+        "stream_latency_vs_single_frame": raw["latency_streaming_b1"]["s_per_step"]
+        / raw["latency_single_frame_b1"]["s_per_step"],
+    }
+    print("\nTraining (K=3, batch 32 samples, data loading included)")
+    for name in ("train_naive", "train_chunked"):
+        r = raw[name]
+        print(f"  {name:<16} {r['windows_per_s']:8.0f} windows/s  {r['s_per_step']:.3f} s/step  peak {r['peak_mb']:.0f} MB")
+    print(f"  chunked / naive: {ratios['train_chunked_vs_naive']:.2f}x   (goal >= 3x)")
+    print("  cached latents / images: n/a (cache-latents not implemented yet)   (goal >= 10x)")
+    print("\nPer-step critic latency")
+    for n_envs in (1, 16):
+        for mode in modes:
+            r = raw[f"latency_{mode}_b{n_envs}"]
+            print(f"  {mode:<19} batch {n_envs:>2}: {1e3 * r['s_per_step']:7.2f} ms  peak {r['peak_mb']:.0f} MB")
+    for n_envs in (1, 16):
+        ratio = raw[f"latency_streaming_b{n_envs}"]["s_per_step"] / raw[f"latency_single_frame_b{n_envs}"]["s_per_step"]
+        naive = raw[f"latency_naive_b{n_envs}"]["s_per_step"] / raw[f"latency_streaming_b{n_envs}"]["s_per_step"]
+        print(f"  batch {n_envs:>2}: streaming / single-frame {ratio:.2f}x (goal <= 1.3x); naive / streaming {naive:.2f}x")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({**ratios, "raw": raw}, indent=2))
+        print(f"\nWritten to {args.json}")
+
+
+if __name__ == "__main__":
+    main()

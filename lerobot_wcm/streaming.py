@@ -1,0 +1,87 @@
+"""A streaming critic for control loops and vectorised envs.
+
+Each step encodes only the new frame of every env and keeps a ring buffer of the last K
+(language-conditioned) latents per env, so a step costs one frame encoding plus a K-token trunk
+pass, instead of re-encoding K frames. Values equal the full recomputation on K-frame windows
+(`tests/test_streaming.py`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from lerobot.processor import PolicyProcessorPipeline
+
+    from lerobot_wcm.modeling_wcm import WCMRewardModel
+
+
+class StreamingCritic:
+    """V_t for `num_envs` environments stepped together.
+
+    Usage::
+
+        stream = StreamingCritic(critic, num_envs=16, preprocessor=pre)
+        for obs, first in env_loop():          # obs: dict of [N, ...] tensors, first: [N] bool
+            values = stream.step(obs, tasks, first=first)   # [N]
+
+    `first[i]` marks the first frame of a new episode in env i (as after an auto-reset): its
+    history is cleared before the frame is added.
+    """
+
+    def __init__(
+        self,
+        critic: WCMRewardModel,
+        num_envs: int = 1,
+        preprocessor: PolicyProcessorPipeline | None = None,
+        compile: bool = False,
+    ):
+        self.critic = critic.eval()
+        self.model = critic.model
+        self.preprocessor = preprocessor
+        self.k = critic.config.n_obs_steps
+        self.keys = critic.config.observation_keys
+        device = next(critic.parameters()).device
+        self.latents = torch.zeros(num_envs, self.k, critic.config.dim_model, device=device)
+        self.valid = torch.zeros(num_envs, self.k, dtype=torch.bool, device=device)
+        # torch.compile of the frame encoder (most of a step's cost); see benchmarks/speed.py for
+        # whether it pays on your machine.
+        self._encode = torch.compile(self.model.encode) if compile else self.model.encode
+
+    @property
+    def num_envs(self) -> int:
+        return self.latents.shape[0]
+
+    @torch.inference_mode()
+    def reset(self, env_ids: Tensor | list[int] | None = None) -> None:
+        """Forget the history of `env_ids` (all envs when None)."""
+        if env_ids is None:
+            self.valid.zero_()
+        else:
+            self.valid[torch.as_tensor(env_ids, device=self.valid.device, dtype=torch.long)] = False
+
+    @torch.inference_mode()
+    def step(self, obs: dict[str, Any], tasks: list[str] | str, first: Tensor | None = None) -> Tensor:
+        """Add one frame per env and return the envs' values [N]."""
+        if isinstance(tasks, str):
+            tasks = [tasks] * self.num_envs
+        if self.preprocessor is not None:
+            obs = self.preprocessor({**obs, "task": tasks})
+        missing = [k for k in self.keys if k not in obs]
+        if missing:
+            raise KeyError(f"Observation has no {missing}; the critic reads {self.keys}.")
+        if first is not None:
+            self.reset(torch.as_tensor(first, device=self.valid.device).nonzero().flatten())
+        frame = {k: obs[k].unsqueeze(1) for k in self.keys}  # [N, 1, ...]
+        if next(iter(frame.values())).shape[0] != self.num_envs:
+            raise ValueError(f"Expected {self.num_envs} envs, got {next(iter(frame.values())).shape[0]}.")
+        _, x = self._encode(frame, tasks)
+        self.latents = torch.roll(self.latents, shifts=-1, dims=1)
+        self.valid = torch.roll(self.valid, shifts=-1, dims=1)
+        self.latents[:, -1] = x[:, 0]
+        self.valid[:, -1] = True
+        h = self.model.trunk_windows(self.latents, self.valid)
+        return self.model.value_head(h)[:, 0, 0]
