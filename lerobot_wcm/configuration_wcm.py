@@ -15,6 +15,7 @@ from lerobot_wcm.returns import ReturnDefinition
 keep_wcm_columns()
 
 VISION_ENCODERS = ("cnn", "vit", "hf")
+TRUNKS = ("transformer", "frame_stack")
 SIGREG_TARGETS = ("z", "h")
 
 
@@ -25,7 +26,8 @@ class WCMConfig(RewardModelConfig):
     trained jointly with an action-conditioned next-latent predictor.
 
     Ablations are configurations: `n_obs_steps=1, lambda_pred=0` is a single-frame critic and
-    `lambda_pred=0` alone is the history transformer without world prediction.
+    `lambda_pred=0` alone is the history transformer without world prediction, and
+    `trunk="frame_stack"` the frame-stack MLP critic.
     """
 
     # --- History ---
@@ -64,6 +66,9 @@ class WCMConfig(RewardModelConfig):
     tasks: list[str] = field(default_factory=list)
 
     # --- Trunk and heads ---
+    # "transformer": the causal history trunk; "frame_stack": the K latents concatenated into an
+    # MLP (the frame-stack baseline of the paper's ablations).
+    trunk: str = "transformer"
     dim_model: int = 128
     n_heads: int = 4
     n_layers: int = 2
@@ -117,6 +122,8 @@ class WCMConfig(RewardModelConfig):
             raise ValueError(f"vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
         if self.vision_encoder == "hf" and not self.vision_pretrained_name:
             raise ValueError("vision_encoder='hf' needs --reward_model.vision_pretrained_name=<hub id or path>")
+        if self.trunk not in TRUNKS:
+            raise ValueError(f"trunk must be one of {TRUNKS}, got {self.trunk!r}")
         if self.sigreg_on not in SIGREG_TARGETS:
             raise ValueError(f"sigreg_on must be one of {SIGREG_TARGETS}, got {self.sigreg_on!r}")
         if self.dim_model % self.n_heads:

@@ -1,4 +1,4 @@
-"""Opening LeRobot datasets and writing new copies of them atomically.
+"""The `--dataset.*` flags of the tools, and writing new dataset copies atomically.
 
 Every tool that writes a dataset goes through `atomic_output_dir`, so that a crash leaves no
 half-written output and the input is never touched.
@@ -13,10 +13,6 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 
 @dataclass
@@ -65,10 +61,3 @@ def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Pat
         os.replace(work, output_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-
-
-def open_dataset(source: DatasetSource, **kwargs) -> LeRobotDataset:
-    """Open a LeRobotDataset from a local root or the Hub (same code path as lerobot-train)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(source.repo_id, root=source.root, revision=source.revision, **kwargs)

@@ -111,7 +111,11 @@ class WorldCriticModel(nn.Module):
         layer = nn.TransformerEncoderLayer(
             dim, config.n_heads, config.dim_feedforward, config.dropout, batch_first=True, norm_first=True
         )
-        self.trunk = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        if config.trunk == "transformer":
+            self.trunk = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        else:  # frame_stack: the K latents side by side (missing frames zeroed) through an MLP
+            k = config.n_obs_steps
+            self.trunk = nn.Sequential(nn.Linear(k * dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
         self.trunk_norm = nn.LayerNorm(dim)
         self.value_head = nn.Sequential(
             nn.Linear(dim, config.value_hidden_dim), nn.GELU(), nn.Linear(config.value_hidden_dim, 1)
@@ -132,6 +136,9 @@ class WorldCriticModel(nn.Module):
         b, t, d = x.shape
         xw = x.unfold(1, k, 1).permute(0, 1, 3, 2).reshape(-1, k, d)  # [B*W, K, D]
         vw = valid.unfold(1, k, 1).reshape(-1, k)  # [B*W, K]
+        if self.config.trunk == "frame_stack":
+            h = self.trunk_norm(self.trunk((xw * vw[..., None]).flatten(1)))
+            return h.view(b, t - k + 1, d)
         positions = (vw.long().cumsum(1) - 1).clamp(min=0)
         xw = xw + self.pos_embedding(positions)
         # Causal attention over frames that exist; a padded query still sees itself so that no

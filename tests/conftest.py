@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,9 @@ import pytest
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
+
+
+TRAIN_STEPS = 200
 
 
 def dir_digest(root: Path) -> dict[str, str]:
@@ -62,3 +67,32 @@ def tiny_vit(tmp_path_factory) -> Path:
     from tiny_models import save_tiny_vit
 
     return save_tiny_vit(tmp_path_factory.mktemp("models") / "tiny_vit")
+
+
+@pytest.fixture(scope="session")
+def trained(labelled_dataset, tmp_path_factory) -> Path:
+    """A critic trained by a real `lerobot-train` run on the labelled toy dataset."""
+    out = tmp_path_factory.mktemp("train") / "wcm"
+    cmd = [
+        str(Path(sys.executable).parent / "lerobot-train"),
+        "--reward_model.type=wcm",
+        "--dataset.repo_id=local/toy_returns",
+        f"--dataset.root={labelled_dataset}",
+        "--reward_model.text_encoder=null",
+        "--reward_model.device=cpu",
+        "--reward_model.dim_model=64",
+        "--reward_model.cnn_channels=[16,32,64]",
+        "--reward_model.sigreg_num_directions=256",
+        "--reward_model.optimizer_lr=1e-3",
+        f"--output_dir={out}",
+        f"--steps={TRAIN_STEPS}",
+        "--batch_size=16",
+        "--num_workers=0",
+        f"--log_freq={TRAIN_STEPS // 3}",
+        f"--save_freq={TRAIN_STEPS}",
+        "--seed=0",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    (out / "train.log").write_text(proc.stderr)
+    return out

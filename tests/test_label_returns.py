@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -35,14 +34,12 @@ def test_columns_match_the_definition(labelled_dataset, toy_dataset):
     src = _frames(toy_dataset)
     for e in np.unique(ep):
         m = ep == e
-        n = m.sum()
         success = bool(np.asarray(src["next.success"])[m].any())
         assert succ[m].all() == success and succ[m].any() == success
         expected_last = 0.0 if success else -rd.c_fail[next(iter(rd.c_fail))]
         assert rew[m][np.argmax(t[m])] == expected_last
         order = np.argsort(t[m])
         np.testing.assert_allclose(raw[m][order], np.cumsum(rew[m][order][::-1])[::-1], atol=1e-4)
-        assert n == m.sum()
     assert ret.min() == pytest.approx(-1.0) and ret.max() == pytest.approx(1.0)
     stats = json.loads((labelled_dataset / "meta/stats.json").read_text())
     assert {"return", "return_raw", "reward"} <= set(stats)
@@ -141,4 +138,3 @@ def test_failure_midway_leaves_no_output(toy_dataset, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="disk full"):
         label_returns(_cfg(toy_dataset, tmp_path / "out"))
     assert list(tmp_path.iterdir()) == []
-    shutil.rmtree(tmp_path, ignore_errors=True)

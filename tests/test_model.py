@@ -151,6 +151,22 @@ def test_lambda_zero_and_single_frame_ablations():
     assert torch.allclose(single.compute_reward(batch), single.compute_reward(squeezed))
 
 
+def test_frame_stack_baseline_trains_and_ignores_padding():
+    critic = make_critic(trunk="frame_stack")
+    loss, _ = critic.train().forward(make_batch(critic))
+    loss.backward()
+    assert critic.model.trunk[0].weight.grad.abs().sum() > 0
+    critic.eval()
+    batch = make_batch(critic, b=2, t=3)
+    pad = torch.tensor([[True, False, False]] * 2)
+    padded = dict(batch, **{f"{k}_is_pad": pad for k in ("observation.images.front", "observation.state")})
+    noisy = dict(padded, **{"observation.state": batch["observation.state"].clone()})
+    noisy["observation.state"][:, 0] = 50.0
+    assert torch.allclose(critic.compute_reward(padded), critic.compute_reward(noisy))
+    with pytest.raises(ValueError, match="trunk"):
+        make_critic(trunk="lstm")
+
+
 def test_sigreg_placement_is_configurable():
     for target in ("z", "h"):
         critic = make_critic(sigreg_on=target, lambda_pred=0.0)

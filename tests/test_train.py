@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-STEPS = 200
 
 
 def _batches(critic, root: Path, n: int = 4, batch_size: int = 32):
@@ -28,34 +25,6 @@ def critic_meta(root: Path):
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
     return LeRobotDatasetMetadata("local/toy_returns", root=root)
-
-
-@pytest.fixture(scope="module")
-def trained(labelled_dataset, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("train") / "wcm"
-    cmd = [
-        str(Path(sys.executable).parent / "lerobot-train"),
-        "--reward_model.type=wcm",
-        "--dataset.repo_id=local/toy_returns",
-        f"--dataset.root={labelled_dataset}",
-        "--reward_model.text_encoder=null",
-        "--reward_model.device=cpu",
-        "--reward_model.dim_model=64",
-        "--reward_model.cnn_channels=[16,32,64]",
-        "--reward_model.sigreg_num_directions=256",
-        "--reward_model.optimizer_lr=1e-3",
-        f"--output_dir={out}",
-        f"--steps={STEPS}",
-        "--batch_size=16",
-        "--num_workers=0",
-        f"--log_freq={STEPS // 3}",
-        f"--save_freq={STEPS}",
-        "--seed=0",
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    (out / "train.log").write_text(proc.stderr)
-    return out
 
 
 def test_checkpoint_has_weights_config_processors_and_return_definition(trained):
