@@ -33,7 +33,7 @@ TABLE_KEYS = ("auroc_25", "auroc_50", "auroc_75", "auroc_last", "spearman", "mse
 @dataclass
 class DemoConfig:
     output_dir: Path = Path("outputs/wcm_demo")
-    # A smaller, faster run (about 3 minutes on 2 CPU cores instead of about 15).
+    # A smaller, faster smoke run (about 3.5 minutes on 2 CPU cores instead of about 12).
     quick: bool = False
     seed: int = 0
     # Overrides of the mode's defaults.
