@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +32,20 @@ class Episode:
 
     def __len__(self) -> int:
         return len(self.action)
+
+
+@contextlib.contextmanager
+def _no_datasets_progress_bars() -> Iterator[None]:
+    """Silence the `datasets` bars: one "Map" bar per saved episode would drown the episode bar."""
+    import datasets
+
+    was_on = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if was_on:
+            datasets.enable_progress_bars()
 
 
 def episode_features(cameras: dict[str, tuple[int, int]], state_dim: int, action_dim: int) -> dict:
@@ -64,7 +79,7 @@ def write_dataset(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     counts: dict[str, dict[str, int]] = {}
-    with atomic_output_dir(output_dir) as root:
+    with _no_datasets_progress_bars(), atomic_output_dir(output_dir) as root:
         ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=root, use_videos=False)
         for ep in tqdm(episodes, total=total, desc="Generating episodes", unit="ep"):
             kind_code = EPISODE_KINDS.index(ep.kind)

@@ -359,8 +359,6 @@ def _generate_group(
 def generate(cfg: MetaWorldGenConfig) -> Path:
     """Generate the episodes of `cfg` and write them atomically to `cfg.output_dir`; return it."""
     _validate(cfg)
-    import datasets
-
     image_key = f"observation.images.{cfg.camera}"
     features = episode_features({image_key: (cfg.image_size, cfg.image_size)}, state_dim=4, action_dim=4)
     total = len(cfg.tasks) * len(EPISODE_KINDS) * cfg.episodes_per_kind
@@ -370,15 +368,11 @@ def generate(cfg: MetaWorldGenConfig) -> Path:
         "config": {**asdict(cfg), "output_dir": str(cfg.output_dir)},
         "fps": FPS,
     }
-    bars_were_on = datasets.is_progress_bar_enabled()
-    datasets.disable_progress_bars()  # one "Map" bar per saved episode would drown the episode bar
     try:
         with contextlib.closing(_episodes(cfg, image_key, meta)) as episodes:
             return write_dataset(cfg.output_dir, cfg.repo_id, FPS, features, episodes, total, meta)
     finally:
         _close_envs()
-        if bars_were_on:
-            datasets.enable_progress_bars()
 
 
 def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[Episode]:
