@@ -47,8 +47,8 @@ class StreamingCritic:
         device = next(critic.parameters()).device
         self.latents = torch.zeros(num_envs, self.k, critic.config.dim_model, device=device)
         self.valid = torch.zeros(num_envs, self.k, dtype=torch.bool, device=device)
-        # torch.compile of the frame encoder (most of a step's cost); see benchmarks/speed.py for
-        # whether it pays on your machine.
+        # Optional torch.compile of the frame encoder. Whether it pays on a CPU has not been
+        # measured yet: `python benchmarks/speed.py --compile` measures it.
         self._encode = torch.compile(self.model.encode) if compile else self.model.encode
 
     @property

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import itertools
 import json
 import logging
@@ -113,16 +114,22 @@ def valid_tasks() -> list[str]:
     return [t for t in ALL_V3_ENVIRONMENTS if hasattr(policies, _policy_class_name(t))]
 
 
-def task_instruction(task: str) -> str:
-    """Natural-language instruction for a task: LeRobot's MetaWorld wording, else from the name."""
+@functools.cache
+def _lerobot_task_descriptions() -> dict[str, str]:
+    """LeRobot's MetaWorld task descriptions (read once per process)."""
     import importlib.resources
 
-    # Same strings as LeRobot's MetaWorld env, so that evaluation there sees the training text.
     table = importlib.resources.files("lerobot") / "envs" / "metaworld_config.json"
     try:
-        descriptions = json.loads(table.read_text())["TASK_DESCRIPTIONS"]
+        return json.loads(table.read_text())["TASK_DESCRIPTIONS"]
     except (OSError, KeyError, ValueError):
-        descriptions = {}
+        return {}
+
+
+def task_instruction(task: str) -> str:
+    """Natural-language instruction for a task: LeRobot's MetaWorld wording, else from the name."""
+    # Same strings as LeRobot's MetaWorld env, so that evaluation there sees the training text.
+    descriptions = _lerobot_task_descriptions()
     if task in descriptions:
         return descriptions[task]
     return task.removesuffix("-v3").replace("-", " ").capitalize()
