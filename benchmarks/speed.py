@@ -10,8 +10,10 @@
    env) vs naive re-encoding of K frames vs a single-frame critic, at batch 1 and 16.
 3. Peak memory (max RSS) of each measurement; every measurement runs in its own fresh process.
 
-The cached-latent vs image-input comparison (train_cached_vs_images) needs `cache-latents`,
-which is not implemented yet: it is reported as null.
+The cached-latent vs image-input comparison trains the same chunked critic with a frozen
+pretrained-size tower (ViT-S/16 at 224 px, random weights: nothing can be downloaded here, and
+speed does not depend on the weights' values) once on the images and once on the copy written by
+`lerobot-wcm cache-latents`.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def train_rate(data: str, chunk_size: int, steps: int, batch_size: int) -> dict:
+def train_rate(data: str, chunk_size: int, steps: int, batch_size: int, critic_kw: dict | None = None) -> dict:
     """Training windows per second, through LeRobotDataset + DataLoader as lerobot-train does."""
     import torch
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -54,12 +56,16 @@ def train_rate(data: str, chunk_size: int, steps: int, batch_size: int) -> dict:
 
     torch.manual_seed(0)
     meta = LeRobotDatasetMetadata("bench", root=data)
-    cfg = WCMConfig(chunk_size=chunk_size, **CRITIC)
+    cfg = WCMConfig(chunk_size=chunk_size, **CRITIC, **(critic_kw or {}))
     critic = WCMRewardModel(cfg, dataset_meta=meta).train()
     pre, _ = make_wcm_pre_post_processors(cfg, dataset_stats=meta.stats)
     ds = LeRobotDataset("bench", root=data, delta_timestamps=resolve_delta_timestamps(cfg, meta))
-    loader = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True))
-    opt = torch.optim.AdamW(critic.parameters(), lr=1e-4)
+    def batches():  # endless, like lerobot-train's cycling loader
+        while True:
+            yield from torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True)
+
+    loader = batches()
+    opt = torch.optim.AdamW(critic.get_optim_params(), lr=1e-4)
     k = cfg.n_obs_steps
 
     def one_step() -> int:
@@ -69,7 +75,7 @@ def train_rate(data: str, chunk_size: int, steps: int, batch_size: int) -> dict:
         loss.backward()
         opt.step()
         # Windows with both targets: the last frame and its successor exist.
-        valid = ~batch[f"{cfg.camera_keys[0]}_is_pad"]
+        valid = ~batch[f"{cfg.state_key}_is_pad"]
         return int((valid[:, k - 1 : -1] & valid[:, k:]).sum())
 
     one_step()  # warm-up
@@ -117,6 +123,28 @@ def latency(data: str, mode: str, n_envs: int, steps: int, compile: bool = False
     return {"s_per_step": (time.perf_counter() - start) / steps, "peak_mb": _peak_mb()}
 
 
+def save_vit_s16(path: Path) -> Path:
+    """ViT-S/16 at 224 px (DINOv2-small's size class) with random weights, saved for from_pretrained."""
+    import torch
+    from transformers import ViTConfig, ViTModel
+
+    torch.manual_seed(0)
+    config = ViTConfig(image_size=224, patch_size=16, hidden_size=384, intermediate_size=1536,
+                       num_hidden_layers=12, num_attention_heads=6)
+    ViTModel(config).save_pretrained(path)
+    return path
+
+
+def make_cache(data: str, tower: str, out: Path) -> dict:
+    """Run `cache-latents`; return its wall time (a one-off cost, amortised over training)."""
+    from lerobot_wcm.dataset_io import DatasetSource
+    from lerobot_wcm.latents import CacheLatentsConfig, cache_latents
+
+    start = time.perf_counter()
+    cache_latents(CacheLatentsConfig(DatasetSource("bench", data), tower, out, batch_size=32))
+    return {"s": time.perf_counter() - start, "peak_mb": _peak_mb()}
+
+
 def isolated(fn, *args) -> dict:
     """Run one measurement in a fresh process, so that its peak memory is its own."""
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
@@ -130,6 +158,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="also measure torch.compile for the streaming critic")
     args = parser.parse_args()
     train_steps, latency_steps = (15, 30) if args.quick else (60, 200)
+    cached_steps = (2, 30) if args.quick else (6, 100)  # image steps through the tower take seconds
 
     with tempfile.TemporaryDirectory() as tmp:
         print("Generating and labelling the benchmark dataset (64 px toy task) ...", flush=True)
@@ -138,6 +167,16 @@ def main() -> None:
         for name, chunk in (("train_naive", 1), ("train_chunked", 8)):
             print(f"Training rate: {name} ...", flush=True)
             raw[name] = isolated(train_rate, data, chunk, train_steps, 32)
+        tower = str(save_vit_s16(Path(tmp) / "vit_s16"))
+        frozen = dict(vision_encoder="hf", vision_pretrained_name=tower, freeze_vision_encoder=True)
+        # A smaller dataset of the same kind: caching runs the tower over every frame once, and
+        # the training rate does not depend on the dataset's size.
+        small = str(make_data(Path(tmp) / "small", episodes_per_kind=1 if args.quick else 2, image_size=64))
+        print("Caching latents with the frozen ViT-S/16 ...", flush=True)
+        raw["cache_latents"] = isolated(make_cache, small, tower, Path(tmp) / "latents")
+        for name, root, steps in (("train_frozen_images", small, cached_steps[0]), ("train_frozen_cached", str(Path(tmp) / "latents"), cached_steps[1])):
+            print(f"Training rate: {name} ...", flush=True)
+            raw[name] = isolated(train_rate, root, 8, steps, 8, frozen)
         modes = ["streaming", "naive", "single_frame"] + (["streaming_compiled"] if args.compile else [])
         for n_envs in (1, 16):
             for mode in modes:
@@ -146,7 +185,7 @@ def main() -> None:
 
     ratios = {
         "train_chunked_vs_naive": raw["train_chunked"]["windows_per_s"] / raw["train_naive"]["windows_per_s"],
-        "train_cached_vs_images": None,  # needs cache-latents (not implemented yet)
+        "train_cached_vs_images": raw["train_frozen_cached"]["windows_per_s"] / raw["train_frozen_images"]["windows_per_s"],
         "stream_latency_vs_single_frame": raw["latency_streaming_b1"]["s_per_step"]
         / raw["latency_single_frame_b1"]["s_per_step"],
     }
@@ -155,7 +194,12 @@ def main() -> None:
         r = raw[name]
         print(f"  {name:<16} {r['windows_per_s']:8.0f} windows/s  {r['s_per_step']:.3f} s/step  peak {r['peak_mb']:.0f} MB")
     print(f"  chunked / naive: {ratios['train_chunked_vs_naive']:.2f}x   (goal >= 3x)")
-    print("  cached latents / images: n/a (cache-latents not implemented yet)   (goal >= 10x)")
+    print("\nTraining with a frozen ViT-S/16 (224 px), chunked, batch 8 samples")
+    for name in ("train_frozen_images", "train_frozen_cached"):
+        r = raw[name]
+        print(f"  {name:<20} {r['windows_per_s']:8.1f} windows/s  {r['s_per_step']:.3f} s/step  peak {r['peak_mb']:.0f} MB")
+    print(f"  cached latents / images: {ratios['train_cached_vs_images']:.1f}x   (goal >= 10x); "
+          f"cache-latents itself took {raw['cache_latents']['s']:.0f} s once")
     print("\nPer-step critic latency")
     for n_envs in (1, 16):
         for mode in modes:

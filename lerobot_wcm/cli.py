@@ -11,6 +11,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("lerobot_wcm.demo", "CPU demo: generate data, label returns, train and evaluate critics"),
     "make-dataset": ("lerobot_wcm.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy, metaworld)"),
     "label-returns": ("lerobot_wcm.label_returns", "write a dataset copy with per-frame returns"),
+    "cache-latents": ("lerobot_wcm.latents", "write a dataset copy with a frozen vision tower's latents per camera"),
+    "label-advantages": ("lerobot_wcm.advantages", "write a dataset copy with a critic's values and N-step advantages"),
     "eval-critic": ("lerobot_wcm.eval_critic", "value curves, AUROC and videos of a trained critic"),
 }
 

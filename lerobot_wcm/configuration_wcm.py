@@ -52,6 +52,9 @@ class WCMConfig(RewardModelConfig):
     image_features: list[str] | None = None
     # Add `observation.state` (projected) to the frame latent when the dataset has it.
     use_state: bool = True
+    # Camera key -> latent column, filled when training on a `lerobot-wcm cache-latents` copy
+    # (the frozen tower's features are read instead of the images). Not set by hand.
+    latent_features: dict[str, str] | None = None
     cnn_channels: tuple[int, ...] = (32, 64, 128, 128)
     vit_patch_size: int = 8
     vit_n_layers: int = 2
@@ -122,6 +125,8 @@ class WCMConfig(RewardModelConfig):
             raise ValueError(f"vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
         if self.vision_encoder == "hf" and not self.vision_pretrained_name:
             raise ValueError("vision_encoder='hf' needs --reward_model.vision_pretrained_name=<hub id or path>")
+        if self.latent_features and (self.vision_encoder != "hf" or not self.freeze_vision_encoder):
+            raise ValueError("Cached latents (latent_features) need vision_encoder='hf' with freeze_vision_encoder=true.")
         if self.trunk not in TRUNKS:
             raise ValueError(f"trunk must be one of {TRUNKS}, got {self.trunk!r}")
         if self.sigreg_on not in SIGREG_TARGETS:

@@ -10,7 +10,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,3 +61,36 @@ def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Pat
         os.replace(work, output_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def write_modified_copy(
+    dataset,
+    output_dir: Path,
+    repo_id: str,
+    add: dict[str, tuple] | None = None,
+    remove: list[str] | None = None,
+    records: dict[str, dict] | None = None,
+    finish: Callable[[Path], None] | None = None,
+) -> Path:
+    """Write a new copy of `dataset` with columns added/removed, atomically; return its path.
+
+    `add` maps a column to (values in row order, feature info), as LeRobot's `modify_features`
+    takes it. Stats are recomputed, the source's own `meta/wcm_*.json` records travel with the copy,
+    and `records` (path relative to the root -> JSON object) are written next to them.
+    `finish(root)` may add files (plots) before the copy appears.
+    """
+    import json
+
+    from lerobot.datasets.dataset_tools import modify_features, recompute_stats
+
+    source = Path(dataset.root)
+    with atomic_output_dir(output_dir, [source]) as work:
+        new = modify_features(dataset, add_features=add or None, remove_features=remove or None, output_dir=work, repo_id=repo_id)
+        recompute_stats(new)
+        for extra in sorted((source / "meta").glob("wcm_*.json")):
+            shutil.copy2(extra, work / "meta" / extra.name)
+        for rel, record in (records or {}).items():
+            (work / rel).write_text(json.dumps(record, indent=2))
+        if finish is not None:
+            finish(work)
+    return Path(output_dir).expanduser().resolve()

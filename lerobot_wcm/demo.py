@@ -1,9 +1,10 @@
 """`lerobot-wcm demo`: the CPU demo, end to end, on data it generates.
 
-1. generate a small partially observable dataset (the toy reaching task; success, near-success,
-   random-motion and stall episodes), 2. label returns, 3. train WCM and the single-frame
-   baseline with `lerobot-train` on the training episodes, 4. evaluate both on held-out episodes,
-5. print a comparison table, 6. write plots, a value-curve video and the critics.
+1. generate a small MetaWorld dataset (success, near-success, random-motion and stall episodes;
+   `--env=toy` uses the toy reaching task instead, which needs no MuJoCo), 2. label returns,
+3. train WCM and the single-frame baseline with `lerobot-train` on the training episodes,
+4. evaluate both on held-out episodes, 5. print a comparison table, 6. write plots, a value-curve
+video and the critics.
 
 Held-out episodes are split by reset id, so a stall and the success it was paired with stay in
 the same split. Every step is an ordinary command; the demo prints each one before running it.
@@ -11,67 +12,61 @@ the same split. Every step is an ordinary command; the demo prints each one befo
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import os
-import shlex
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+from lerobot_wcm.experiment import ABLATIONS, bin_path, eval_critic, run, split_by_reset, train_critic
 
-# name -> lerobot-train overrides; the ablations are configurations of one model.
-CRITICS: dict[str, list[str]] = {
-    "wcm": ["--reward_model.n_obs_steps=3", "--reward_model.lambda_pred=0.4"],
-    "single_frame": ["--reward_model.n_obs_steps=1", "--reward_model.lambda_pred=0.0"],
-}
+CRITICS = {name: ABLATIONS[name] for name in ("wcm", "single_frame")}
 TABLE_KEYS = ("auroc_25", "auroc_50", "auroc_75", "auroc_last", "spearman", "mse", "td_error")
+ENVS = ("metaworld", "toy")
+# (env, quick) -> tasks, episodes per kind and task, training steps and batch, the generated image
+# size and the size the critics encode (smaller is faster; the videos keep the generated size).
+PRESETS: dict[tuple[str, bool], dict] = {
+    ("metaworld", False): dict(tasks=["drawer-open-v3", "button-press-v3"], episodes_per_kind=30, steps=800,
+                               batch_size=32, image_size=64, critic_image_size=32),
+    ("metaworld", True): dict(tasks=["drawer-open-v3"], episodes_per_kind=8, steps=150,
+                              batch_size=16, image_size=64, critic_image_size=32),
+    ("toy", False): dict(tasks=None, episodes_per_kind=50, steps=1000, batch_size=32, image_size=32, critic_image_size=32),
+    ("toy", True): dict(tasks=None, episodes_per_kind=12, steps=150, batch_size=16, image_size=32, critic_image_size=32),
+}
 
 
 @dataclass
 class DemoConfig:
     output_dir: Path = Path("outputs/wcm_demo")
-    # A smaller, faster smoke run (about 3.5 minutes on 2 CPU cores instead of about 12).
+    # A short smoke run instead of the full demo (see the README for measured times).
     quick: bool = False
+    # "metaworld" (MuJoCo, rendered camera) or "toy" (a 2-D reaching task, no simulator).
+    env: str = "metaworld"
     seed: int = 0
-    # Overrides of the mode's defaults.
+    # Overrides of the preset of (env, quick).
+    tasks: list[str] | None = None
     episodes_per_kind: int | None = None
     steps: int | None = None
+    batch_size: int | None = None
+    image_size: int | None = None
+    critic_image_size: int | None = None
     critics: list[str] = field(default_factory=lambda: list(CRITICS))
 
-    @property
-    def n_episodes_per_kind(self) -> int:
-        return self.episodes_per_kind or (12 if self.quick else 50)
-
-    @property
-    def n_steps(self) -> int:
-        return self.steps or (200 if self.quick else 1000)
+    def setting(self, name: str):
+        value = getattr(self, name)
+        return PRESETS[(self.env, self.quick)][name] if value is None else value
 
 
-def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Train/val episode indices; episodes that share a reset id land in the same split."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from lerobot_wcm.constants import RESET_ID_KEY
-
-    cols = LeRobotDataset("demo", root=root).hf_dataset.with_format("numpy")
-    ep = np.asarray(cols["episode_index"]).reshape(-1)
-    reset = np.asarray(cols[RESET_ID_KEY]).reshape(-1)
-    resets = np.unique(reset)
-    rng = np.random.default_rng(seed)
-    val_resets = set(rng.choice(resets, size=max(1, round(val_fraction * len(resets))), replace=False).tolist())
-    val = sorted({int(e) for e, r in zip(ep, reset, strict=True) if r in val_resets})
-    train = sorted(set(map(int, np.unique(ep))) - set(val))
-    return train, val
-
-
-def run(cmd: list[str]) -> None:
-    print(f"\n$ {shlex.join(cmd)}", flush=True)
-    # One intra-op thread per process: the data-loader worker has the other core, and two OpenMP
-    # threads contending with it for 2 cores make small matmuls tens of times slower.
-    subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+def make_data(cfg: DemoConfig, raw: Path) -> str:
+    """Run the generator; return the dataset's repo id."""
+    common = [f"--output_dir={raw}", f"--episodes_per_kind={cfg.setting('episodes_per_kind')}", f"--seed={cfg.seed}",
+              f"--image_size={cfg.setting('image_size')}"]
+    if cfg.env == "toy":
+        run([bin_path("lerobot-wcm"), "make-dataset", "toy", *common, "--repo_id=local/wcm_demo"])
+    else:
+        tasks = json.dumps(cfg.setting("tasks")).replace(" ", "").replace('"', "")
+        run([bin_path("lerobot-wcm"), "make-dataset", "metaworld", *common, f"--tasks={tasks}", "--num_workers=2", "--repo_id=local/wcm_demo"])
+    return "local/wcm_demo"
 
 
 def format_table(results: dict[str, dict]) -> str:
@@ -84,56 +79,34 @@ def format_table(results: dict[str, dict]) -> str:
 
 
 def demo(cfg: DemoConfig) -> dict[str, dict]:
-    bin_dir = Path(sys.executable).parent
+    if cfg.env not in ENVS:
+        raise ValueError(f"--env must be one of {ENVS}, got {cfg.env!r}")
+    unknown = [c for c in cfg.critics if c not in CRITICS]
+    if unknown:
+        raise ValueError(f"Unknown critics {unknown}; the demo compares {list(CRITICS)}.")
+    if cfg.env == "metaworld" and importlib.util.find_spec("metaworld") is None:
+        raise ImportError(
+            "The MetaWorld demo needs the metaworld extra: pip install 'lerobot_policy_wcm[metaworld]' "
+            "(or run the simulator-free demo with --env=toy)."
+        )
     out = Path(cfg.output_dir).resolve()
     if out.exists():
         raise FileExistsError(f"{out} exists; pass a new --output_dir (the demo never overwrites a run).")
-    data, labelled = out / "data" / "toy", out / "data" / "toy_returns"
+    raw, labelled = out / "data" / "raw", out / "data" / "labelled"
     start = time.perf_counter()
-    wcm = str(bin_dir / "lerobot-wcm")
-    run([wcm, "make-dataset", "toy", f"--output_dir={data}", f"--episodes_per_kind={cfg.n_episodes_per_kind}", f"--seed={cfg.seed}"])
-    run([wcm, "label-returns", "--dataset.repo_id=local/wcm_toy", f"--dataset.root={data}", f"--output_dir={labelled}", "--output_repo_id=local/wcm_toy_returns"])
+    repo_id = make_data(cfg, raw)
+    run([bin_path("lerobot-wcm"), "label-returns", f"--dataset.repo_id={repo_id}", f"--dataset.root={raw}",
+         f"--output_dir={labelled}", f"--output_repo_id={repo_id}_returns"])
+    repo_id += "_returns"
     train_eps, val_eps = split_by_reset(labelled, val_fraction=0.25, seed=cfg.seed)
     print(f"\n{len(train_eps)} training episodes, {len(val_eps)} held-out episodes (split by reset id)")
 
     results: dict[str, dict] = {}
+    steps = cfg.setting("steps")
     for name in cfg.critics:
-        run_dir = out / "critics" / name
-        run(
-            [
-                str(bin_dir / "lerobot-train"),
-                "--reward_model.type=wcm",
-                "--dataset.repo_id=local/wcm_toy_returns",
-                f"--dataset.root={labelled}",
-                f"--dataset.episodes={json.dumps(train_eps).replace(' ', '')}",
-                "--reward_model.text_encoder=null",
-                "--reward_model.device=cpu",
-                "--reward_model.optimizer_lr=1e-3",
-                *CRITICS[name],
-                f"--output_dir={run_dir}",
-                f"--steps={cfg.n_steps}",
-                "--batch_size=32",
-                "--num_workers=1",
-                f"--log_freq={max(cfg.n_steps // 10, 1)}",
-                f"--save_freq={cfg.n_steps}",
-                f"--seed={cfg.seed}",
-                f"--job_name=wcm_demo_{name}",
-            ]
-        )
-        eval_dir = out / "eval" / name
-        run(
-            [
-                wcm,
-                "eval-critic",
-                f"--critic={run_dir}",
-                "--dataset.repo_id=local/wcm_toy_returns",
-                f"--dataset.root={labelled}",
-                f"--episodes={json.dumps(val_eps).replace(' ', '')}",
-                f"--output_dir={eval_dir}",
-                f"--videos={1 if name == 'wcm' else 0}",
-            ]
-        )
-        results[name] = json.loads((eval_dir / "summary.json").read_text())
+        flags = [*CRITICS[name], f"--reward_model.image_size={cfg.setting('critic_image_size')}"]
+        run_dir = train_critic(labelled, repo_id, train_eps, flags, out / "critics" / name, steps, cfg.seed, cfg.setting("batch_size"))
+        results[name] = eval_critic(run_dir, labelled, repo_id, val_eps, out / "eval" / name, videos=int(name == "wcm"))
 
     (out / "summary.json").write_text(json.dumps(results, indent=2))
     print(f"\nHeld-out evaluation ({len(val_eps)} episodes):\n{format_table(results)}")

@@ -8,6 +8,9 @@ Three kinds sit behind one interface (`FrameEncoder.forward(images [N, C, H, W] 
 
 from __future__ import annotations
 
+import hashlib
+import json
+
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
@@ -53,15 +56,17 @@ class ViTEncoder(nn.Module):
         return self.norm(self.blocks(tokens)[:, 0])
 
 
-class HFVisionEncoder(nn.Module):
-    """A Hugging Face vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained.
+class HFVisionTower(nn.Module):
+    """A Hugging Face vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained:
+    images [N, 3, H, W] in [0, 1] -> pooled features [N, feature_dim].
 
     Images are resized to the tower's size and normalised with its image processor's mean/std
     (ImageNet's when the checkpoint ships no processor). The pooled output (or the CLS token)
-    is projected to dim_model.
+    is the feature. A frozen tower always runs in eval mode, so its features are a pure function
+    of the image: what `lerobot-wcm cache-latents` stores.
     """
 
-    def __init__(self, name_or_path: str, dim: int, freeze: bool):
+    def __init__(self, name_or_path: str, freeze: bool):
         super().__init__()
         from transformers import AutoConfig, AutoImageProcessor, AutoModel
 
@@ -71,6 +76,7 @@ class HFVisionEncoder(nn.Module):
         self.tower = getattr(model, "vision_model", model)
         vision_config = getattr(config, "vision_config", config)
         self.image_size = int(vision_config.image_size)
+        self.feature_dim = int(vision_config.hidden_size)
         try:
             processor = AutoImageProcessor.from_pretrained(name_or_path)
             mean, std = processor.image_mean, processor.image_std
@@ -82,9 +88,8 @@ class HFVisionEncoder(nn.Module):
         if freeze:
             self.tower.requires_grad_(False)
             self.tower.eval()
-        self.proj = nn.Linear(int(vision_config.hidden_size), dim)
 
-    def train(self, mode: bool = True) -> HFVisionEncoder:
+    def train(self, mode: bool = True) -> HFVisionTower:
         super().train(mode)
         if self.frozen:
             self.tower.eval()
@@ -97,9 +102,44 @@ class HFVisionEncoder(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
             out = self.tower(pixel_values=pixels)
         pooled = getattr(out, "pooler_output", None)
-        if pooled is None:
-            pooled = out.last_hidden_state[:, 0]
-        return self.proj(pooled)
+        return out.last_hidden_state[:, 0] if pooled is None else pooled
+
+    def fingerprint(self) -> str:
+        """SHA-256 of everything that determines the features: weights, input size, mean/std.
+
+        Two towers with the same fingerprint give the same features whatever their names or
+        paths; any changed weight gives another fingerprint.
+        """
+        digest = hashlib.sha256()
+        digest.update(json.dumps([self.image_size, self.mean.flatten().tolist(), self.std.flatten().tolist()]).encode())
+        for name, tensor in sorted(self.tower.state_dict().items()):
+            t = tensor.detach().cpu().contiguous().reshape(-1)
+            digest.update(f"{name}:{t.dtype}:{tuple(tensor.shape)}".encode())
+            digest.update(t.view(torch.uint8).numpy().tobytes())
+        return digest.hexdigest()
+
+
+class HFVisionEncoder(nn.Module):
+    """An `HFVisionTower` and a learned projection of its features to dim_model.
+
+    `project` alone is the path for features cached by `lerobot-wcm cache-latents`.
+    """
+
+    def __init__(self, name_or_path: str, dim: int, freeze: bool):
+        super().__init__()
+        self.backbone = HFVisionTower(name_or_path, freeze)
+        self.proj = nn.Linear(self.backbone.feature_dim, dim)
+
+    def project(self, features: Tensor) -> Tensor:
+        if features.shape[-1] != self.backbone.feature_dim:
+            raise ValueError(
+                f"Cached latents have {features.shape[-1]} features; this critic's tower gives "
+                f"{self.backbone.feature_dim}. Re-run `lerobot-wcm cache-latents` with the critic's encoder."
+            )
+        return self.proj(features)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.project(self.backbone(images))
 
 
 def make_frame_encoder(config: WCMConfig, in_channels: int, image_size: int) -> nn.Module:
@@ -126,6 +166,7 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.camera_keys = config.camera_keys
         self.state_key = config.state_key
+        self.latent_features = config.latent_features
         dim = config.dim_model
         self.encoder: nn.Module | None = None
         if self.camera_keys:
@@ -146,17 +187,28 @@ class ObservationEncoder(nn.Module):
             self.state_proj = nn.Sequential(nn.Linear(state_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """Latents [B, T, dim] for inputs shaped [B, T, ...] (T frames per sample)."""
+        """Latents [B, T, dim] for inputs shaped [B, T, ...] (T frames per sample).
+
+        A camera comes as images or, from a latent cache, as its tower features [B, T, F] under
+        `latent_features[camera]`; the tower then does not run.
+        """
         parts: list[Tensor] = []
         if self.encoder is not None:
-            first = batch[self.camera_keys[0]]
+            cached = self.latent_features is not None and self.camera_keys[0] not in batch
+            keys = [self.latent_features[k] for k in self.camera_keys] if cached else self.camera_keys
+            first = batch[keys[0]]
             b, t = first.shape[:2]
-            images = torch.stack([batch[k] for k in self.camera_keys], dim=2)  # [B, T, n_cam, C, H, W]
-            flat = images.flatten(0, 2)
-            if self.image_size is not None and flat.shape[-1] != self.image_size:
-                flat = F.interpolate(flat, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
-            tokens = self.encoder(flat).view(b * t, len(self.camera_keys), -1) + self.camera_embedding
-            if len(self.camera_keys) == 1:
+            if cached:
+                features = torch.stack([batch[k] for k in keys], dim=2).flatten(0, 2)  # [B*T*n_cam, F]
+                tokens = self.encoder.project(features)
+            else:
+                images = torch.stack([batch[k] for k in keys], dim=2)  # [B, T, n_cam, C, H, W]
+                flat = images.flatten(0, 2)
+                if self.image_size is not None and flat.shape[-1] != self.image_size:
+                    flat = F.interpolate(flat, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
+                tokens = self.encoder(flat)
+            tokens = tokens.view(b * t, len(keys), -1) + self.camera_embedding
+            if len(keys) == 1:
                 fused = tokens[:, 0]
             else:
                 fused = self.pool(self.pool_query.expand(len(tokens), -1, -1), tokens, tokens, need_weights=False)[0][:, 0]

@@ -50,7 +50,7 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
 
     from lerobot_wcm.evaluation.metrics import critic_metrics, to_jsonable
     from lerobot_wcm.evaluation.plots import plot_kind_summary, plot_value_curves, write_value_video
-    from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_frames, episode_values, history_timestamps
+    from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_frames, episode_values
     from lerobot_wcm.loading import load_critic
 
     critic, pre = load_critic(cfg.critic, device=cfg.device)
@@ -62,7 +62,6 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
         root=src.root,
         revision=src.revision,
         episodes=cfg.episodes,
-        delta_timestamps=history_timestamps(critic, meta.fps),
     )
     episodes = episode_values(critic, pre, dataset, batch_size=cfg.batch_size)
     gamma = critic.config.return_definition.gamma if critic.config.return_definition else 1.0

@@ -27,7 +27,7 @@ from lerobot_wcm.constants import (
     REWARD_KEY,
     SUCCESS_CANDIDATES,
 )
-from lerobot_wcm.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
+from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
 from lerobot_wcm.returns import ReturnDefinition, compute_returns
 
 logger = logging.getLogger(__name__)
@@ -110,7 +110,6 @@ def resolve_success_labels(cfg: LabelReturnsConfig, features: dict, hf_dataset, 
 def label_returns(cfg: LabelReturnsConfig) -> Path:
     """Write the labelled copy and return its path."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-    from lerobot.datasets.dataset_tools import add_features, recompute_stats
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
@@ -134,7 +133,7 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
 
     labelled, definition = compute_returns(lengths, success, tasks, cfg.gamma, cfg.c_fail, cfg.normalization)
 
-    # add_features slices each column in the parquet row order, which is hf_dataset's order.
+    # modify_features slices each column in the parquet row order, which is hf_dataset's order.
     cols = dataset.hf_dataset.with_format("numpy")
     row_ep = np.asarray(cols["episode_index"]).reshape(-1)
     row_t = np.asarray(cols["frame_index"]).reshape(-1)
@@ -150,16 +149,13 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
         EPISODE_SUCCESS_KEY: (columns[EPISODE_SUCCESS_KEY], {"dtype": "bool", **scalar}),
     }
     repo_id = cfg.output_repo_id or f"{cfg.dataset.repo_id}_returns"
-    with atomic_output_dir(cfg.output_dir, [meta.root]) as work:
-        new = add_features(dataset, features, output_dir=work, repo_id=repo_id)
-        recompute_stats(new)
-        record = {
-            "definition": definition.to_dict(),
-            "source_dataset": cfg.dataset.repo_id,
-            "success_source": source,
-            "episode_success": {str(e): s for e, s in sorted(success.items())},
-        }
-        (work / RETURNS_META_FILE).write_text(json.dumps(record, indent=2))
+    record = {
+        "definition": definition.to_dict(),
+        "source_dataset": cfg.dataset.repo_id,
+        "success_source": source,
+        "episode_success": {str(e): s for e, s in sorted(success.items())},
+    }
+    write_modified_copy(dataset, cfg.output_dir, repo_id, add=features, records={RETURNS_META_FILE: record})
     n_success = sum(success.values())
     logger.info("Labelled %d episodes (%d successes) -> %s", len(episodes), n_success, cfg.output_dir)
     return Path(cfg.output_dir).resolve()

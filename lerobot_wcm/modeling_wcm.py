@@ -30,6 +30,7 @@ from lerobot_wcm.configuration_wcm import WCMConfig
 from lerobot_wcm.constants import RETURN_KEY, RETURNS_META_FILE
 from lerobot_wcm.encoders import ObservationEncoder
 from lerobot_wcm.language import TextConditioner
+from lerobot_wcm.latents import apply_latent_cache, check_latent_cache
 from lerobot_wcm.returns import ReturnDefinition
 from lerobot_wcm.sigreg import SIGReg
 
@@ -216,6 +217,8 @@ class WCMRewardModel(PreTrainedRewardModel):
             fill_config_from_dataset(config, dataset_meta)
         config.validate_features()
         self.model = WorldCriticModel(config)
+        if dataset_meta is not None and config.latent_features:
+            check_latent_cache(self.model.obs_encoder.encoder.backbone, dataset_meta)
         self._init_return_tables()
         self.register_buffer("_step", torch.zeros((), dtype=torch.long), persistent=False)
 
@@ -232,20 +235,23 @@ class WCMRewardModel(PreTrainedRewardModel):
         """Observations with a time axis [B, T, ...], the task strings, and the validity mask."""
         k = self.config.n_obs_steps
         obs: dict[str, Tensor] = {}
+        latents = self.config.latent_features or {}
         for key in self.config.observation_keys:
+            feature_ndim = len(self.config.input_features[key].shape)
+            if key not in batch and latents.get(key) in batch:  # a latent-cache training batch
+                key, feature_ndim = latents[key], 1
             if key not in batch:
                 raise KeyError(
                     f"Batch has no {key!r}; this critic reads {self.config.observation_keys}. "
                     "Check the dataset's features against the critic's config (input_features)."
                 )
             x = batch[key]
-            feature_ndim = len(self.config.input_features[key].shape)
             if x.dim() == feature_ndim + 1:  # [B, ...]: one frame per sample
                 x = x.unsqueeze(1)
             if x.dim() != feature_ndim + 2 or x.shape[1] < k:
                 raise ValueError(
                     f"{key} has shape {tuple(x.shape)}; expected [B, T >= K={k}, "
-                    f"*{tuple(self.config.input_features[key].shape)}] (frames oldest first)."
+                    f"<{feature_ndim} feature dims>] (frames oldest first)."
                 )
             obs[key] = x
         lengths = {key: x.shape[1] for key, x in obs.items()}
@@ -404,6 +410,7 @@ def fill_config_from_dataset(config: WCMConfig, dataset_meta: Any) -> None:
 
     if not config.input_features:
         config.input_features = dataset_to_policy_features(dataset_meta.features)
+        apply_latent_cache(config, dataset_meta)
     if config.dataset_repo_id is None:
         config.dataset_repo_id = dataset_meta.repo_id
     if not config.tasks and dataset_meta.tasks is not None:

@@ -47,8 +47,9 @@ class StreamingCritic:
         device = next(critic.parameters()).device
         self.latents = torch.zeros(num_envs, self.k, critic.config.dim_model, device=device)
         self.valid = torch.zeros(num_envs, self.k, dtype=torch.bool, device=device)
-        # Optional torch.compile of the frame encoder. Whether it pays on a CPU has not been
-        # measured yet: `python benchmarks/speed.py --compile` measures it.
+        # Optional torch.compile of the frame encoder. On a 2-core CPU it measured 1.55x faster
+        # at 16 envs and no faster for one env (`benchmarks/speed.py --compile`), after a
+        # compilation of about a minute on the first step.
         self._encode = torch.compile(self.model.encode) if compile else self.model.encode
 
     @property

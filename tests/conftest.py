@@ -69,30 +69,42 @@ def tiny_vit(tmp_path_factory) -> Path:
     return save_tiny_vit(tmp_path_factory.mktemp("models") / "tiny_vit")
 
 
-@pytest.fixture(scope="session")
-def trained(labelled_dataset, tmp_path_factory) -> Path:
-    """A critic trained by a real `lerobot-train` run on the labelled toy dataset."""
-    out = tmp_path_factory.mktemp("train") / "wcm"
+def lerobot_train(repo_id: str, root: Path, out: Path, steps: int, *flags: str) -> str:
+    """Run a real `lerobot-train --reward_model.type=wcm` on CPU; return its log (stderr)."""
     cmd = [
         str(Path(sys.executable).parent / "lerobot-train"),
         "--reward_model.type=wcm",
-        "--dataset.repo_id=local/toy_returns",
-        f"--dataset.root={labelled_dataset}",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
         "--reward_model.text_encoder=null",
         "--reward_model.device=cpu",
-        "--reward_model.dim_model=64",
-        "--reward_model.cnn_channels=[16,32,64]",
-        "--reward_model.sigreg_num_directions=256",
-        "--reward_model.optimizer_lr=1e-3",
+        *flags,
         f"--output_dir={out}",
-        f"--steps={TRAIN_STEPS}",
-        "--batch_size=16",
+        f"--steps={steps}",
         "--num_workers=0",
-        f"--log_freq={TRAIN_STEPS // 3}",
-        f"--save_freq={TRAIN_STEPS}",
+        f"--log_freq={max(steps // 3, 1)}",
+        f"--save_freq={steps}",
         "--seed=0",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
-    (out / "train.log").write_text(proc.stderr)
+    return proc.stderr
+
+
+@pytest.fixture(scope="session")
+def trained(labelled_dataset, tmp_path_factory) -> Path:
+    """A critic trained by a real `lerobot-train` run on the labelled toy dataset."""
+    out = tmp_path_factory.mktemp("train") / "wcm"
+    log = lerobot_train(
+        "local/toy_returns",
+        labelled_dataset,
+        out,
+        TRAIN_STEPS,
+        "--reward_model.dim_model=64",
+        "--reward_model.cnn_channels=[16,32,64]",
+        "--reward_model.sigreg_num_directions=256",
+        "--reward_model.optimizer_lr=1e-3",
+        "--batch_size=16",
+    )
+    (out / "train.log").write_text(log)
     return out

@@ -17,13 +17,15 @@ import pyarrow.parquet as pq  # noqa: E402
 from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, RESET_ID_KEY, SUCCESS_KEY  # noqa: E402
 from lerobot_wcm.datagen import metaworld as mw  # noqa: E402
 
-# button-press: the shortest scripted successes (56-65 steps), so a short max_steps still has them.
+# button-press: the shortest scripted successes (14-17 frames at the default action_repeat of 4),
+# so a short max_steps still has them.
 TASK = "button-press-v3"
 IMAGE_KEY = "observation.images.corner2"
+MAX_STEPS = 25
 
 
 def _cfg(output_dir: Path, **kw) -> mw.MetaWorldGenConfig:
-    defaults = dict(tasks=[TASK], episodes_per_kind=2, image_size=32, max_steps=80, seed=0)
+    defaults = dict(tasks=[TASK], episodes_per_kind=2, image_size=32, max_steps=MAX_STEPS, seed=0)
     return mw.MetaWorldGenConfig(output_dir=output_dir, **{**defaults, **kw})
 
 
@@ -77,15 +79,20 @@ def test_success_column_is_the_envs(dataset, episodes):
                 success = _col(ep, SUCCESS_KEY)[:, 0]
                 # Only the last frame may be a success; a failure runs to max_steps.
                 assert not success[:-1].any()
-                assert success[-1] or len(ep) == 80
-                # Replaying the recorded actions from the recorded reset state gives the same
-                # states and the same success flags in the env.
-                obs = mw._reset(env, rand_vecs[int(_col(ep, RESET_ID_KEY)[0, 0])], 80)
+                assert success[-1] or len(ep) == MAX_STEPS
+                # Replaying the recorded actions (each held for action_repeat control steps, up
+                # to a success) from the recorded reset state gives the same states and the same
+                # success flags in the env.
+                repeat = mw.MetaWorldGenConfig(output_dir=Path()).action_repeat
+                obs = mw._reset(env, rand_vecs[int(_col(ep, RESET_ID_KEY)[0, 0])], MAX_STEPS * repeat)
                 for state, action, succ in zip(
                     _col(ep, "observation.state"), _col(ep, "action"), success, strict=True
                 ):
                     np.testing.assert_array_equal(obs[:4].astype(np.float32), state)
-                    obs, _, _, _, info = env.step(action)
+                    for _ in range(repeat):
+                        obs, _, _, _, info = env.step(action)
+                        if info["success"]:
+                            break
                     assert bool(info["success"]) == succ
     finally:
         env.close()
@@ -116,7 +123,7 @@ def test_features_and_lerobot_loading(dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     info = json.loads((dataset / "meta/info.json").read_text())
-    assert info["fps"] == mw.FPS
+    assert info["fps"] == 20  # 80 Hz control, each action held for 4 steps
     assert info["features"]["observation.state"]["shape"] == [4]  # hand xyz + gripper, current frame only
     assert info["features"]["action"]["shape"] == [4]
     assert info["features"][IMAGE_KEY]["shape"] == [32, 32, 3]
@@ -128,7 +135,7 @@ def test_features_and_lerobot_loading(dataset):
 
 
 def test_deterministic_and_independent_of_workers(tmp_path):
-    tiny = dict(episodes_per_kind=1, max_steps=30)
+    tiny = dict(episodes_per_kind=1, max_steps=10)
     a = mw.generate(_cfg(tmp_path / "a", **tiny))
     b = mw.generate(_cfg(tmp_path / "b", num_workers=1, **tiny))
     c = mw.generate(_cfg(tmp_path / "c", seed=1, **tiny))

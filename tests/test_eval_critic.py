@@ -43,3 +43,27 @@ def test_critic_cameras_missing_from_dataset_is_refused(trained, labelled_datase
     cfg = EvalCriticConfig(critic=str(trained), dataset=DatasetSource("x", str(no_cam)), output_dir=tmp_path / "e")
     with pytest.raises(ValueError, match=r"observation\.images\.top"):
         evaluate_critic(cfg)
+
+
+def test_episode_values_equal_the_per_frame_k_window_values(trained, labelled_dataset):
+    """Whole-episode evaluation (each frame encoded once) gives each frame's own K-window value."""
+    import numpy as np
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.evaluation.values import episode_values
+    from lerobot_wcm.loading import load_critic
+
+    critic, pre = load_critic(trained)
+    episodes = [0, 3, 7]
+    got = episode_values(critic, pre, LeRobotDataset("x", root=labelled_dataset, episodes=episodes), batch_size=16)
+    k = critic.config.n_obs_steps
+    history = {key: [i / 10 for i in range(1 - k, 1)] for key in critic.config.observation_keys}
+    reference = LeRobotDataset("x", root=labelled_dataset, episodes=episodes, delta_timestamps=history)
+    assert reference.fps == 10
+    items = [reference[i] for i in range(len(reference))]
+    expected = critic.compute_reward(pre(torch.utils.data.default_collate(items))).numpy()
+    assert [e.episode_index for e in got] == episodes
+    assert sum(len(e.values) for e in got) == len(items)
+    np.testing.assert_allclose(np.concatenate([e.values for e in got]), expected, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.concatenate([e.returns for e in got]), [float(i["return"]) for i in items], rtol=1e-6)

@@ -195,7 +195,7 @@ def test_clip_text_encoder_conditions_on_the_instruction_and_caches_it(tiny_clip
 
 def test_hf_vision_tower_frozen(tiny_vit):
     critic = make_critic(vision_encoder="hf", vision_pretrained_name=str(tiny_vit), freeze_vision_encoder=True)
-    tower = critic.model.obs_encoder.encoder.tower
+    tower = critic.model.obs_encoder.encoder.backbone.tower
     critic.train()
     assert not tower.training
     trainable = {id(p) for p in critic.get_optim_params()}

@@ -42,12 +42,12 @@ def save_tiny_clip_text(path: Path) -> Path:
     return path
 
 
-def save_tiny_vit(path: Path, image_size: int = 32) -> Path:
-    """A 2-layer, 32-wide ViT vision tower."""
+def save_tiny_vit(path: Path, image_size: int = 32, seed: int = 0) -> Path:
+    """A 2-layer, 32-wide ViT vision tower (random weights drawn from `seed`)."""
     import torch
     from transformers import ViTConfig, ViTModel
 
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     config = ViTConfig(
         image_size=image_size,
         patch_size=8,

@@ -17,9 +17,13 @@ Every random draw is seeded from (seed, reset_id, kind, attempt), so the dataset
 on `num_workers` or on which process simulated which episode.
 
 Frame t holds o_t (image and proprioception), the action a_t taken from it, and
-``next.success`` = the environment's success flag after a_t. The dataset fps is 80, MetaWorld's
-control rate (frame_skip 5 x 2.5 ms) and the fps of LeRobot's own MetaWorld env, so that timestamps
-are physical seconds. The camera image follows LeRobot's MetaWorld env: ``corner2`` is moved closer
+``next.success`` = the environment's success flag after a_t. Each action is held for
+``action_repeat`` MetaWorld control steps (80 Hz: frame_skip 5 x 2.5 ms), and one frame is recorded
+per action, so the dataset fps is 80 / action_repeat and timestamps are physical seconds. At 80 Hz
+consecutive 64 px frames differ by less than a pixel (the hand moves at most 1 cm per step), which
+leaves the world head nothing to predict and a K=3 history only 25 ms of context; the default of
+4 (20 fps) gives both something to see. The scripted policies are P-controllers whose gains stay
+stable under a 4-step hold. The camera image follows LeRobot's MetaWorld env: ``corner2`` is moved closer
 and the upside-down ``corner*`` cameras are rotated by 180 degrees.
 """
 
@@ -48,7 +52,7 @@ from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
 
 logger = logging.getLogger(__name__)
 
-FPS = 80
+CONTROL_HZ = 80  # MetaWorld's env.step rate
 # Cameras of MetaWorld's shared scene (metaworld/assets/objects/assets/xyz_base.xml).
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
 # near_success / stall attempts drawn before giving up and keeping one that succeeds.
@@ -85,9 +89,11 @@ class MetaWorldGenConfig:
     # One of CAMERAS. corner2 is the view of LeRobot's MetaWorld env.
     camera: str = "corner2"
     seed: int = 0
-    # Frames per episode at most; failures run to it. Scripted successes take 55-120 frames on
-    # the default tasks.
-    max_steps: int = 150
+    # Frames per episode at most; failures run to it. With action_repeat=4, scripted successes
+    # take 14-30 frames on the default tasks.
+    max_steps: int = 60
+    # MetaWorld control steps per recorded frame (the action is held); fps = 80 / action_repeat.
+    action_repeat: int = 4
     repo_id: str = "local/wcm_metaworld"
     # Processes that simulate and render while the main process writes; 0 = all in-process.
     # The output does not depend on it.
@@ -104,6 +110,10 @@ class _Rollout:
     @property
     def success(self) -> bool:
         return bool(self.successes) and self.successes[-1]
+
+
+def fps(cfg: MetaWorldGenConfig) -> int:
+    return CONTROL_HZ // cfg.action_repeat
 
 
 def valid_tasks() -> list[str]:
@@ -173,9 +183,9 @@ def _draw_reset(env: Any, rng: np.random.Generator) -> np.ndarray:
     return env._last_rand_vec.copy()
 
 
-def _reset(env: Any, rand_vec: np.ndarray, max_steps: int) -> np.ndarray:
+def _reset(env: Any, rand_vec: np.ndarray, control_steps: int) -> np.ndarray:
     env._last_rand_vec = np.array(rand_vec, dtype=np.float64)
-    env.max_path_length = max_steps
+    env.max_path_length = control_steps
     obs, _ = env.reset()
     return obs
 
@@ -187,8 +197,11 @@ def _render(env: Any, camera: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, camera: str | None) -> _Rollout:
-    """Run `actor` from `obs` until the first env success or `max_steps`; render if `camera`."""
+def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: int, camera: str | None) -> _Rollout:
+    """Run `actor` from `obs` until the first env success or `max_steps` frames; render if `camera`.
+
+    Each action is held for `repeat` control steps, stopping early at a success.
+    """
     out = _Rollout([], [], [], [])
     for _ in range(max_steps):
         if camera is not None:
@@ -196,7 +209,10 @@ def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, camera: st
         # The 39-D observation repeats the previous frame at 18:36; keep only the current hand state.
         out.states.append(obs[:4].astype(np.float32))
         action = np.clip(actor(obs), -1.0, 1.0).astype(np.float32)
-        obs, _, _, _, info = env.step(action)
+        for _ in range(repeat):
+            obs, _, _, _, info = env.step(action)
+            if info["success"]:
+                break
         out.actions.append(action)
         out.successes.append(bool(info["success"]))
         if out.successes[-1]:
@@ -275,10 +291,12 @@ def _validate(cfg: MetaWorldGenConfig) -> None:
         or cfg.max_steps < 2
         or cfg.image_size < 8
         or cfg.num_workers < 0
+        or cfg.action_repeat < 1
+        or CONTROL_HZ % cfg.action_repeat
     ):
         raise ValueError(
-            "Need at least one task, episodes_per_kind >= 1, max_steps >= 2, image_size >= 8 and "
-            f"num_workers >= 0; got {cfg}"
+            "Need at least one task, episodes_per_kind >= 1, max_steps >= 2, image_size >= 8, "
+            f"num_workers >= 0 and an action_repeat that divides {CONTROL_HZ}; got {cfg}"
         )
 
 
@@ -295,14 +313,15 @@ def _episode(
     `make_actor(rng, attempt)` builds the actor. Attempts are tried without rendering (about 20x
     cheaper); the last one is kept regardless.
     """
+    control_steps = cfg.max_steps * cfg.action_repeat
     for attempt in range(attempts):
         if attempt == attempts - 1:
             break
         actor = make_actor(np.random.default_rng([*seed, attempt]), attempt)
-        if not _rollout(env, _reset(env, rand_vec, cfg.max_steps), actor, cfg.max_steps, None).success:
+        if not _rollout(env, _reset(env, rand_vec, control_steps), actor, cfg.max_steps, cfg.action_repeat, None).success:
             break
     actor = make_actor(np.random.default_rng([*seed, attempt]), attempt)
-    return _rollout(env, _reset(env, rand_vec, cfg.max_steps), actor, cfg.max_steps, cfg.camera)
+    return _rollout(env, _reset(env, rand_vec, control_steps), actor, cfg.max_steps, cfg.action_repeat, cfg.camera)
 
 
 # The env of the current task in this process. Only one is kept: closing an env whose GL
@@ -373,11 +392,11 @@ def generate(cfg: MetaWorldGenConfig) -> Path:
     meta = {
         "generator": "metaworld",
         "config": {**asdict(cfg), "output_dir": str(cfg.output_dir)},
-        "fps": FPS,
+        "fps": fps(cfg),
     }
     try:
         with contextlib.closing(_episodes(cfg, image_key, meta)) as episodes:
-            return write_dataset(cfg.output_dir, cfg.repo_id, FPS, features, episodes, total, meta)
+            return write_dataset(cfg.output_dir, cfg.repo_id, fps(cfg), features, episodes, total, meta)
     finally:
         _close_envs()
 

@@ -30,10 +30,24 @@ def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:
         raise ValueError("The dataset has no returns: label it first with `lerobot-wcm label-returns`.")
 
 
-def history_timestamps(critic: WCMRewardModel, fps: float) -> dict[str, list[float]]:
-    """delta_timestamps for the K history frames only (no next frame: evaluation needs no target)."""
-    k = critic.config.n_obs_steps
-    return {key: [i / fps for i in range(1 - k, 1)] for key in critic.config.observation_keys}
+def _episode_rows(dataset: LeRobotDataset, episode_index: int) -> list[int]:
+    """Rows of hf_dataset that hold the episode's frames, in time order."""
+    ep = dataset.meta.episodes[int(episode_index)]
+    rel = dataset.absolute_to_relative_idx
+    return [rel[i] if rel else i for i in range(int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))]
+
+
+def _episode_columns(dataset: LeRobotDataset, rows: list[int], keys: list[str]) -> dict[str, torch.Tensor]:
+    """The episode's columns [T, ...]: one sliced read for stored columns, a decode per frame for videos."""
+    video = [k for k in keys if k in dataset.meta.video_keys]
+    stored = dataset.hf_dataset[rows[0] : rows[-1] + 1] if rows == list(range(rows[0], rows[-1] + 1)) else dataset.hf_dataset[rows]
+    cols = {k: torch.stack(list(stored[k])) for k in keys if k not in video}
+    if video:
+        # LeRobotDataset rows are absolute frame indices; absolute == relative without an episode filter.
+        absolute = {r: a for a, r in (dataset.absolute_to_relative_idx or {}).items()}
+        frames = [dataset[absolute.get(r, r)] for r in rows]
+        cols.update({k: torch.stack([f[k] for f in frames]) for k in video})
+    return cols
 
 
 @torch.no_grad()
@@ -42,39 +56,45 @@ def episode_values(
     preprocessor: PolicyProcessorPipeline,
     dataset: LeRobotDataset,
     batch_size: int = 128,
-    num_workers: int = 0,
 ) -> list[EpisodeValues]:
-    """Values for every frame of the dataset's episodes (open it with `history_timestamps`)."""
+    """Values for every frame of the dataset's episodes, each from the critic's own K-history.
+
+    Each episode is read once and every frame encoded once: the episode goes through the critic
+    as one sequence whose first K-1 frames are padding (masked exactly as LeRobot's episode-start
+    padding is), in segments of `batch_size` windows. `tests/test_eval_critic.py` checks that
+    this equals the per-frame K-window computation.
+    """
     check_dataset_fits_critic(critic, dataset.meta.features)
     critic.eval()
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
-    cols: dict[str, list[np.ndarray]] = {"ep": [], "t": [], "v": [], "g": [], "s": [], "k": []}
+    k = critic.config.n_obs_steps
+    keys = critic.config.observation_keys
     has_kind = EPISODE_KIND_KEY in dataset.meta.features
-    for batch in tqdm(loader, desc="Critic values", unit="batch"):
-        for cam in critic.config.camera_keys:
-            if batch[cam].dtype == torch.uint8:
-                batch[cam] = batch[cam].float() / 255.0
-        values = critic.compute_reward(preprocessor(dict(batch)))
-        cols["v"].append(values.float().cpu().numpy())
-        cols["ep"].append(batch["episode_index"].numpy().reshape(-1))
-        cols["t"].append(batch["frame_index"].numpy().reshape(-1))
-        cols["g"].append(batch[RETURN_KEY].float().numpy().reshape(-1))
-        cols["s"].append(batch[EPISODE_SUCCESS_KEY].numpy().reshape(-1))
-        if has_kind:
-            cols["k"].append(batch[EPISODE_KIND_KEY].numpy().reshape(-1))
-    arr = {name: np.concatenate(parts) if parts else None for name, parts in cols.items()}
+    extra = [RETURN_KEY, EPISODE_SUCCESS_KEY, "task_index"] + ([EPISODE_KIND_KEY] if has_kind else [])
+    tasks = {int(i): str(t) for t, i in zip(dataset.meta.tasks.index, dataset.meta.tasks["task_index"], strict=True)}
+    episodes = dataset.episodes if dataset.episodes is not None else range(dataset.meta.total_episodes)
     out = []
-    for ep in np.unique(arr["ep"]):
-        m = arr["ep"] == ep
-        order = np.argsort(arr["t"][m])
-        kind = EPISODE_KINDS[int(arr["k"][m][0])] if has_kind else None
+    for ep in tqdm(list(episodes), desc="Critic values", unit="episode"):
+        cols = _episode_columns(dataset, _episode_rows(dataset, ep), keys + extra)
+        n = len(cols[RETURN_KEY])
+        frames = {key: torch.cat([cols[key][:1].expand(k - 1, *cols[key].shape[1:]), cols[key]]) for key in keys}
+        pad = torch.arange(n + k - 1) < k - 1
+        values = []
+        for s in range(0, n, batch_size):  # windows s..e-1 need padded frames s..e+k-2
+            e = min(s + batch_size, n)
+            batch = {key: x[None, s : e + k - 1] for key, x in frames.items()}
+            for cam in critic.config.camera_keys:
+                if batch[cam].dtype == torch.uint8:
+                    batch[cam] = batch[cam].float() / 255.0
+            batch |= {f"{key}_is_pad": pad[None, s : e + k - 1] for key in keys}
+            batch["task"] = [tasks[int(cols["task_index"][0])]]
+            values.append(critic._run(preprocessor(batch), with_losses=False).value[0].float().cpu())
         out.append(
             EpisodeValues(
                 episode_index=int(ep),
-                values=arr["v"][m][order],
-                returns=arr["g"][m][order],
-                success=bool(arr["s"][m][0]),
-                kind=kind,
+                values=torch.cat(values).numpy(),
+                returns=cols[RETURN_KEY].float().numpy().reshape(-1),
+                success=bool(cols[EPISODE_SUCCESS_KEY].reshape(-1)[0]),
+                kind=EPISODE_KINDS[int(cols[EPISODE_KIND_KEY].reshape(-1)[0])] if has_kind else None,
             )
         )
     return out
@@ -82,10 +102,7 @@ def episode_values(
 
 def episode_frames(dataset: LeRobotDataset, episode_index: int, camera: str) -> np.ndarray:
     """One camera's frames of an episode as uint8 [T, H, W, 3] (current frames, no history)."""
-    ep = dataset.meta.episodes[int(episode_index)]
-    rel = dataset.absolute_to_relative_idx
-    rows = [rel[i] if rel else i for i in range(int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))]
-    frames = torch.stack([dataset.hf_dataset[i][camera] for i in rows])  # [T, C, H, W]
+    frames = _episode_columns(dataset, _episode_rows(dataset, episode_index), [camera])[camera]  # [T, C, H, W]
     if frames.dtype != torch.uint8:
         frames = (frames * 255).round().clamp(0, 255).to(torch.uint8)
     return frames.permute(0, 2, 3, 1).numpy()

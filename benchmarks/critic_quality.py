@@ -1,0 +1,140 @@
+"""Critic quality on MetaWorld: the paper's four critics, WCM's K sweep and λ sweep, several seeds.
+
+    python benchmarks/critic_quality.py [--quick] [--json PATH] [--steps N] [--seeds 0 1 2] \
+        [--episodes_per_kind 150] [--tasks drawer-open-v3 button-press-v3 door-open-v3] \
+        [--critics single_frame wcm ...] [--out_dir outputs/critic_quality] [--train_flags=...]
+
+Every critic is the same model under other lerobot-train flags (lerobot_wcm.experiment.ABLATIONS
+plus the sweeps below), trained with the same data, steps, batch and seed, and evaluated with
+`lerobot-wcm eval-critic` on held-out episodes. Each seed draws its own train/val split by reset
+id (a stall stays with its paired success) and seeds its own training. The table gives mean ± std
+over seeds of the mid-episode matched-step AUROC (auroc_50), of its stall-vs-success part, and of
+the Spearman correlation with the return.
+
+Runs are resumable: a (critic, seed) whose summary.json exists under --out_dir is not trained
+again, and the generated data is reused when its generation settings match.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_wcm.experiment import ABLATIONS, bin_path, eval_critic, run, split_by_reset, train_critic
+
+LAMBDA = "--reward_model.lambda_pred"
+K = "--reward_model.n_obs_steps"
+CRITICS: dict[str, list[str]] = {
+    **ABLATIONS,
+    **{f"wcm_k{k}": [f"{K}={k}", f"{LAMBDA}=0.4"] for k in (1, 2, 3, 5)},
+    **{f"wcm_lambda{lam}": [f"{K}=3", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.5, 0.9)},
+}
+# Sweep points that are one of the four critics: trained once, reported under both names.
+SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0": "history_lambda0"}
+MAIN = ("single_frame", "frame_stack", "history_lambda0", "wcm")
+METRICS = ("auroc_50", "auroc_stall", "spearman")
+
+
+def make_data(data_dir: Path, tasks: list[str], episodes_per_kind: int, image_size: int) -> tuple[Path, str]:
+    """Generate and label the dataset once (reused when the settings match); return (root, repo_id)."""
+    raw, labelled, repo_id = data_dir / "raw", data_dir / "labelled", "local/wcm_quality"
+    wanted = {"tasks": tasks, "episodes_per_kind": episodes_per_kind, "image_size": image_size, "seed": 0}
+    record = raw / "meta" / "wcm_generation.json"
+    if record.is_file():
+        have = json.loads(record.read_text())["config"]
+        if {k: have[k] for k in wanted} != wanted:
+            raise SystemExit(f"{raw} was generated with {have}, not {wanted}: pass another --out_dir.")
+    else:
+        run([bin_path("lerobot-wcm"), "make-dataset", "metaworld", f"--output_dir={raw}", f"--repo_id={repo_id}",
+             f"--tasks=[{','.join(tasks)}]", f"--episodes_per_kind={episodes_per_kind}", f"--image_size={image_size}",
+             "--num_workers=2"])
+    if not labelled.exists():
+        run([bin_path("lerobot-wcm"), "label-returns", f"--dataset.repo_id={repo_id}", f"--dataset.root={raw}",
+             f"--output_dir={labelled}", f"--output_repo_id={repo_id}_returns"])
+    return labelled, f"{repo_id}_returns"
+
+
+def scores(summary: dict) -> dict[str, float]:
+    return {
+        "auroc_50": summary["auroc_50"],
+        "auroc_stall": summary["auroc_by_kind"].get("stall"),
+        "spearman": summary["spearman"],
+    }
+
+
+def aggregate(per_seed: list[dict[str, float]]) -> dict[str, dict]:
+    out = {}
+    for m in METRICS:
+        vals = np.array([s[m] for s in per_seed if s[m] is not None], dtype=float)
+        out[m] = {"mean": float(vals.mean()) if len(vals) else None, "std": float(vals.std()) if len(vals) else None}
+    out["seeds"] = len(per_seed)
+    return out
+
+
+def format_table(results: dict[str, dict]) -> str:
+    header = f"{'critic':<18}" + "".join(f"{m:>18}" for m in METRICS) + f"{'seeds':>7}"
+    rows = [header, "-" * len(header)]
+    for name, r in results.items():
+        cells = "".join(
+            f"{r[m]['mean']:>10.3f} ± {r[m]['std']:.3f}" if r[m]["mean"] is not None else f"{'n/a':>18}" for m in METRICS
+        )
+        rows.append(f"{name:<18}{cells}{r['seeds']:>7}")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 12 episodes/kind, 2 seeds, 100 steps, the four critics")
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--out_dir", type=Path, default=Path("outputs/critic_quality"))
+    parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "button-press-v3", "door-open-v3"])
+    parser.add_argument("--episodes_per_kind", type=int)
+    parser.add_argument("--image_size", type=int, default=64)
+    parser.add_argument("--seeds", type=int, nargs="+")
+    parser.add_argument("--steps", type=int)
+    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--critics", nargs="+", choices=list(CRITICS))
+    parser.add_argument("--train_flags", nargs="*", default=[],
+                        help="extra lerobot-train flags for every critic, e.g. --reward_model.image_size=32")
+    args = parser.parse_args()
+    episodes = args.episodes_per_kind or (12 if args.quick else 150)
+    seeds = args.seeds or ([0, 1] if args.quick else [0, 1, 2])
+    steps = args.steps or (100 if args.quick else 1000)
+    critics = args.critics or (list(MAIN) if args.quick else list(CRITICS))
+    out = args.out_dir / f"{len(args.tasks)}tasks_{episodes}eps_{args.image_size}px"
+    start = time.perf_counter()
+
+    data, repo_id = make_data(out / "data", args.tasks, episodes, args.image_size)
+    splits = {seed: split_by_reset(data, val_fraction=0.2, seed=seed) for seed in seeds}
+    budget = f"steps{steps}_bs{args.batch_size}" + "".join(f"_{f.removeprefix('--reward_model.')}" for f in args.train_flags)
+    per_seed: dict[str, list[dict]] = {}
+    # Critic-major order: an interrupted run already holds every seed of the first critics.
+    for name in critics:
+        trained_as = SAME_AS.get(name, name)
+        for seed in seeds:
+            train_eps, val_eps = splits[seed]
+            run_dir = out / budget / f"{trained_as}_seed{seed}"
+            summary_file = run_dir / "eval" / "summary.json"
+            if not summary_file.is_file():
+                print(f"\n== {trained_as}, seed {seed} ({len(train_eps)} train / {len(val_eps)} held-out episodes)", flush=True)
+                train_critic(data, repo_id, train_eps, CRITICS[trained_as] + args.train_flags, run_dir / "train", steps,
+                             seed, args.batch_size, log=run_dir / "train.log")
+                eval_critic(run_dir / "train", data, repo_id, val_eps, run_dir / "eval", log=run_dir / "eval.log")
+            per_seed.setdefault(name, []).append(scores(json.loads(summary_file.read_text())))
+
+    results = {name: aggregate(per_seed[name]) for name in critics}
+    print(f"\nHeld-out critic quality, {len(args.tasks)} tasks x {episodes} episodes/kind, {steps} steps x "
+          f"{args.batch_size} chunks {' '.join(args.train_flags)}, mean ± std over seeds {seeds}:\n{format_table(results)}")
+    print(f"\nDone in {time.perf_counter() - start:.0f} s.")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2))
+        print(f"Written to {args.json}")
+
+
+if __name__ == "__main__":
+    main()

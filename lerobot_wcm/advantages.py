@@ -1,0 +1,193 @@
+"""`lerobot-wcm label-advantages`: a dataset copy with a critic's values and N-step advantages.
+
+    lerobot-wcm label-advantages --critic=PATH_OR_HUB_ID --dataset.repo_id=user/data_returns \
+        [--dataset.root=PATH] [--n_step=10 | --n_step=inf] [--gamma=1.0] \
+        [--positive_fraction=0.3] [--threshold=per_task|global] --output_dir=PATH
+
+A_t = norm(Σ_{k<N} γ^k r_{t+k}) + γ^N V_{t+N} − V_t (RECAP, π*0.6), with V from the critic over
+its own K-history; past an episode's end the sum stops and V is 0, and N = inf is the Monte Carlo
+advantage G_t − V_t. The arithmetic runs on the raw return scale and the result is scaled by the
+task's normalisation factor, so advantages live in the critic's units. New columns: `value`,
+`advantage` and `advantage_positive` (above the per-task, or global, percentile that leaves
+`positive_fraction` of the frames positive). The thresholds and the fractions positive per task and
+per episode kind go to meta/wcm_advantages.json, a histogram to meta/wcm_advantages.png.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, REWARD_KEY
+from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+
+logger = logging.getLogger(__name__)
+
+ADVANTAGES_META_FILE = "meta/wcm_advantages.json"
+ADVANTAGES_PLOT_FILE = "meta/wcm_advantages.png"
+VALUE_KEY, ADVANTAGE_KEY, POSITIVE_KEY = "value", "advantage", "advantage_positive"
+THRESHOLDS = ("per_task", "global")
+
+
+@dataclass
+class LabelAdvantagesConfig:
+    # Critic: a training output dir, a pretrained_model dir, or a Hub repo id.
+    critic: str
+    # A dataset labelled by `lerobot-wcm label-returns`.
+    dataset: DatasetSource
+    # Where the copy is written (must not exist).
+    output_dir: Path
+    # repo_id of the copy; defaults to "<repo_id>_advantages".
+    output_repo_id: str | None = None
+    # N of the N-step advantage; inf gives the Monte Carlo advantage G_t - V_t.
+    n_step: float = 10
+    # Discount; None uses the return definition's (the γ the critic was trained for).
+    gamma: float | None = None
+    # Fraction of frames labelled advantage_positive (RECAP: the top 30%).
+    positive_fraction: float = 0.3
+    # "per_task": one percentile threshold per task; "global": one for the whole dataset.
+    threshold: str = "per_task"
+    batch_size: int = 128
+    device: str | None = None
+
+
+def n_step_advantages(values: np.ndarray, rewards: np.ndarray, n_step: float, gamma: float) -> np.ndarray:
+    """Raw-scale A_t of one episode: Σ_{k<N} γ^k r_{t+k} + γ^N V_{t+N} − V_t, with V = 0 past the end."""
+    values, rewards = np.asarray(values, np.float64), np.asarray(rewards, np.float64)
+    t = len(rewards)
+    n = t if math.isinf(n_step) else min(int(n_step), t)
+    r = np.concatenate([rewards, np.zeros(n)])
+    v = np.concatenate([values, np.zeros(n)])
+    advantage = sum(gamma**k * r[k : k + t] for k in range(n)) - values
+    if not math.isinf(n_step):
+        advantage = advantage + gamma**n * v[n : n + t]
+    return advantage
+
+
+def positive_thresholds(advantages: np.ndarray, tasks: np.ndarray, fraction: float, mode: str) -> dict[str, float]:
+    """The percentile above which `fraction` of the frames are positive: per task, or one global."""
+    q = 1.0 - fraction
+    if mode == "global":
+        thr = float(np.quantile(advantages, q))
+        return {str(task): thr for task in np.unique(tasks)}
+    return {str(task): float(np.quantile(advantages[tasks == task], q)) for task in np.unique(tasks)}
+
+
+def _validate(cfg: LabelAdvantagesConfig) -> None:
+    if cfg.threshold not in THRESHOLDS:
+        raise ValueError(f"--threshold must be one of {THRESHOLDS}, got {cfg.threshold!r}")
+    if not 0.0 < cfg.positive_fraction < 1.0:
+        raise ValueError(f"--positive_fraction must be in (0, 1), got {cfg.positive_fraction}")
+    if not (math.isinf(cfg.n_step) or (cfg.n_step >= 1 and float(cfg.n_step).is_integer())):
+        raise ValueError(f"--n_step must be a positive integer or inf, got {cfg.n_step}")
+    if cfg.gamma is not None and not 0.0 < cfg.gamma <= 1.0:
+        raise ValueError(f"--gamma must be in (0, 1], got {cfg.gamma}")
+
+
+def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
+    """Write the copy with values and advantages; return its path."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_values
+    from lerobot_wcm.loading import load_critic
+
+    _validate(cfg)
+    src = cfg.dataset
+    meta = LeRobotDatasetMetadata(src.repo_id, root=src.root, revision=src.revision)
+    check_output_dir(cfg.output_dir, [meta.root])
+    present = [c for c in (VALUE_KEY, ADVANTAGE_KEY, POSITIVE_KEY) if c in meta.features]
+    if present:
+        raise ValueError(f"Dataset already has the columns {present}; label advantages on the returns-labelled dataset.")
+    critic, pre = load_critic(cfg.critic, device=cfg.device)
+    check_dataset_fits_critic(critic, meta.features)
+    if REWARD_KEY not in meta.features:
+        raise ValueError("The dataset has no `reward` column: label it first with `lerobot-wcm label-returns`.")
+    definition = critic.config.return_definition
+    if definition is None:
+        raise ValueError("The critic has no return definition; train it on a dataset labelled by `label-returns`.")
+    gamma = definition.gamma if cfg.gamma is None else cfg.gamma
+
+    dataset = LeRobotDataset(src.repo_id, root=meta.root, revision=src.revision)
+    episodes = episode_values(critic, pre, dataset, batch_size=cfg.batch_size)
+    cols = dataset.hf_dataset.with_format("numpy")
+    index = np.asarray(cols["index"]).reshape(-1)
+    if not np.array_equal(index, np.arange(len(index))):
+        raise ValueError(f"Dataset at {meta.root} has non-contiguous frame indices; re-save it with LeRobot first.")
+    rewards = np.asarray(cols[REWARD_KEY], np.float64).reshape(-1)
+    kinds = np.asarray(cols[EPISODE_KIND_KEY]).reshape(-1) if EPISODE_KIND_KEY in meta.features else None
+    task_of = {int(i): str(t) for t, i in zip(meta.tasks.index, meta.tasks["task_index"], strict=True)}
+    tasks = np.array([task_of[int(i)] for i in np.asarray(cols["task_index"]).reshape(-1)])
+
+    value = np.empty(len(index), np.float32)
+    advantage = np.empty(len(index), np.float64)
+    for ep in episodes:
+        info = meta.episodes[ep.episode_index]
+        rows = np.arange(int(info["dataset_from_index"]), int(info["dataset_to_index"]))
+        task = tasks[rows[0]]
+        scale, _ = definition.scale_offset(task)
+        raw = n_step_advantages(definition.denormalize(ep.values, task), rewards[rows], cfg.n_step, gamma)
+        value[rows], advantage[rows] = ep.values, scale * raw
+    thresholds = positive_thresholds(advantage, tasks, cfg.positive_fraction, cfg.threshold)
+    positive = advantage > np.array([thresholds[t] for t in tasks])
+
+    record = {
+        "critic": cfg.critic,
+        "n_step": None if math.isinf(cfg.n_step) else int(cfg.n_step),
+        "gamma": gamma,
+        "threshold": cfg.threshold,
+        "positive_fraction": cfg.positive_fraction,
+        "thresholds": thresholds,
+        "fraction_positive_by_task": {t: float(positive[tasks == t].mean()) for t in thresholds},
+        "fraction_positive_by_kind": (
+            {EPISODE_KINDS[int(k)]: float(positive[kinds == k].mean()) for k in np.unique(kinds)} if kinds is not None else {}
+        ),
+        "source_dataset": src.repo_id,
+    }
+    scalar = {"shape": [1], "names": None}
+    add = {
+        VALUE_KEY: (value, {"dtype": "float32", **scalar}),
+        ADVANTAGE_KEY: (advantage.astype(np.float32), {"dtype": "float32", **scalar}),
+        POSITIVE_KEY: (positive, {"dtype": "bool", **scalar}),
+    }
+    repo_id = cfg.output_repo_id or f"{src.repo_id}_advantages"
+    out = write_modified_copy(
+        dataset, cfg.output_dir, repo_id, add=add, records={ADVANTAGES_META_FILE: record},
+        finish=lambda root: _plot_histogram(advantage, tasks, thresholds, root / ADVANTAGES_PLOT_FILE),
+    )
+    for name, fractions in (("task", record["fraction_positive_by_task"]), ("kind", record["fraction_positive_by_kind"])):
+        for key, frac in fractions.items():
+            logger.info("advantage_positive by %s %-32s %.3f", name, key, frac)
+    return out
+
+
+def _plot_histogram(advantage: np.ndarray, tasks: np.ndarray, thresholds: dict[str, float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    bins = np.linspace(advantage.min(), advantage.max() + 1e-9, 60)
+    for i, (task, thr) in enumerate(thresholds.items()):
+        color = f"C{i}"
+        ax.hist(advantage[tasks == task], bins=bins, alpha=0.5, color=color, label=task)
+        ax.axvline(thr, color=color, linestyle="--")
+    ax.set_xlabel("advantage (normalised return units); dashed: positive threshold")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import draccus
+
+    cfg = draccus.parse(LabelAdvantagesConfig, args=argv)
+    path = label_advantages(cfg)
+    print(f"Advantage-labelled dataset written to {path}")
