@@ -24,7 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.experiment import ABLATIONS, bin_path, eval_critic, run, split_by_reset, train_critic
+from lerobot_wcm.experiment import (
+    ABLATIONS,
+    eval_critic,
+    finish,
+    make_metaworld_data,
+    split_by_reset,
+    train_critic,
+)
 
 LAMBDA = "--reward_model.lambda_pred"
 K = "--reward_model.n_obs_steps"
@@ -37,25 +44,6 @@ CRITICS: dict[str, list[str]] = {
 SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0": "history_lambda0"}
 MAIN = ("single_frame", "frame_stack", "history_lambda0", "wcm")
 METRICS = ("auroc_50", "auroc_stall", "spearman")
-
-
-def make_data(data_dir: Path, tasks: list[str], episodes_per_kind: int, image_size: int) -> tuple[Path, str]:
-    """Generate and label the dataset once (reused when the settings match); return (root, repo_id)."""
-    raw, labelled, repo_id = data_dir / "raw", data_dir / "labelled", "local/wcm_quality"
-    wanted = {"tasks": tasks, "episodes_per_kind": episodes_per_kind, "image_size": image_size, "seed": 0}
-    record = raw / "meta" / "wcm_generation.json"
-    if record.is_file():
-        have = json.loads(record.read_text())["config"]
-        if {k: have[k] for k in wanted} != wanted:
-            raise SystemExit(f"{raw} was generated with {have}, not {wanted}: pass another --out_dir.")
-    else:
-        run([bin_path("lerobot-wcm"), "make-dataset", "metaworld", f"--output_dir={raw}", f"--repo_id={repo_id}",
-             f"--tasks=[{','.join(tasks)}]", f"--episodes_per_kind={episodes_per_kind}", f"--image_size={image_size}",
-             "--num_workers=2"])
-    if not labelled.exists():
-        run([bin_path("lerobot-wcm"), "label-returns", f"--dataset.repo_id={repo_id}", f"--dataset.root={raw}",
-             f"--output_dir={labelled}", f"--output_repo_id={repo_id}_returns"])
-    return labelled, f"{repo_id}_returns"
 
 
 def scores(summary: dict) -> dict[str, float]:
@@ -108,7 +96,7 @@ def main() -> None:
     out = args.out_dir / f"{len(args.tasks)}tasks_{episodes}eps_{args.image_size}px"
     start = time.perf_counter()
 
-    data, repo_id = make_data(out / "data", args.tasks, episodes, args.image_size)
+    data, repo_id = make_metaworld_data(out / "data", args.tasks, episodes, args.image_size, "local/wcm_quality")
     splits = {seed: split_by_reset(data, val_fraction=0.2, seed=seed) for seed in seeds}
     budget = f"steps{steps}_bs{args.batch_size}" + "".join(f"_{f.removeprefix('--reward_model.')}" for f in args.train_flags)
     per_seed: dict[str, list[dict]] = {}
@@ -129,11 +117,7 @@ def main() -> None:
     results = {name: aggregate(per_seed[name]) for name in critics}
     print(f"\nHeld-out critic quality, {len(args.tasks)} tasks x {episodes} episodes/kind, {steps} steps x "
           f"{args.batch_size} chunks {' '.join(args.train_flags)}, mean ± std over seeds {seeds}:\n{format_table(results)}")
-    print(f"\nDone in {time.perf_counter() - start:.0f} s.")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
-        print(f"Written to {args.json}")
+    finish(results, args.json, start)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, REWARD_KEY
+from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, REWARD_KEY
 from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
 
 logger = logging.getLogger(__name__)
@@ -144,7 +144,7 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
         "thresholds": thresholds,
         "fraction_positive_by_task": {t: float(positive[tasks == t].mean()) for t in thresholds},
         "fraction_positive_by_kind": (
-            {EPISODE_KINDS[int(k)]: float(positive[kinds == k].mean()) for k in np.unique(kinds)} if kinds is not None else {}
+            {ALL_EPISODE_KINDS[int(k)]: float(positive[kinds == k].mean()) for k in np.unique(kinds)} if kinds is not None else {}
         ),
         "source_dataset": src.repo_id,
     }

@@ -14,6 +14,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "cache-latents": ("lerobot_wcm.latents", "write a dataset copy with a frozen vision tower's latents per camera"),
     "label-advantages": ("lerobot_wcm.advantages", "write a dataset copy with a critic's values and N-step advantages"),
     "eval-critic": ("lerobot_wcm.eval_critic", "value curves, AUROC and videos of a trained critic"),
+    "recipe": ("lerobot_wcm.recipe", "run a recipe (recipes/*.toml): critic, advantages, policy updates, rollouts"),
+    "collect-rollouts": ("lerobot_wcm.rollouts", "run a LeRobot policy in MetaWorld: success rates and a rollouts dataset"),
 }
 
 

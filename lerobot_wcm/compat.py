@@ -4,13 +4,20 @@
    complementary keys (lerobot/processor/converters.py: _COMPLEMENTARY_KEYS); any other dataset
    column is dropped before `forward`. WCM needs `return`, and the RL recipes need the advantage
    columns, so they are appended to that list when lerobot_wcm is imported.
-2. lerobot-train calls `push_model_to_hub(cfg, state_dict=..., dataset_meta=...)` on reward models,
+2. LeRobot's sample-weighting factory (lerobot/utils/sample_weighting.py: make_sample_weighter)
+   knows only `rabc` and `uniform`. `register_awr_weighting` wraps it so that
+   `--sample_weighting.type=awr` builds `lerobot_wcm.awr.AWRWeighter`; lerobot-train imports the
+   factory inside `train()`, after plugin discovery, so it sees the wrapped one.
+3. lerobot-train calls `push_model_to_hub(cfg, state_dict=..., dataset_meta=...)` on reward models,
    whose base class accepts only `cfg`: overridden in `WCMRewardModel.push_model_to_hub`.
 """
 
 from __future__ import annotations
 
+import functools
+
 from lerobot.processor import converters
+from lerobot.utils import sample_weighting
 
 from lerobot_wcm.constants import EPISODE_SUCCESS_KEY, RETURN_KEY
 
@@ -21,3 +28,21 @@ def keep_wcm_columns() -> None:
     """Let the WCM columns through LeRobot's batch -> transition conversion (idempotent)."""
     missing = tuple(k for k in EXTRA_COMPLEMENTARY_KEYS if k not in converters._COMPLEMENTARY_KEYS)
     converters._COMPLEMENTARY_KEYS = converters._COMPLEMENTARY_KEYS + missing
+
+
+def register_awr_weighting() -> None:
+    """Add the `awr` type to LeRobot's sample-weighting factory (idempotent)."""
+    stock = sample_weighting.make_sample_weighter
+    if getattr(stock, "_wcm_awr", False):
+        return
+
+    @functools.wraps(stock)
+    def make_sample_weighter(config, policy, device, dataset_root=None, dataset_repo_id=None):
+        if config is not None and config.type == "awr":
+            from lerobot_wcm.awr import make_awr_weighter
+
+            return make_awr_weighter(config, policy, device, dataset_root, dataset_repo_id)
+        return stock(config, policy, device, dataset_root=dataset_root, dataset_repo_id=dataset_repo_id)
+
+    make_sample_weighter._wcm_awr = True
+    sample_weighting.make_sample_weighter = make_sample_weighter

@@ -13,9 +13,14 @@ EPISODE_SUCCESS_KEY = "episode_success"
 # The return definition and its normalisation constants, stored next to info.json.
 RETURNS_META_FILE = "meta/wcm_returns.json"
 
-# Per-frame episode kind (an index into EPISODE_KINDS) and reset id, written by the generators.
-# Episodes that share a reset id start from the same reset state (a stall and its paired success)
-# and must land in the same train/val split.
+# Per-frame episode kind (an index into ALL_EPISODE_KINDS) and reset id, written by the generators
+# and by `collect-rollouts`. Episodes that share a reset id start from the same reset state (a stall
+# and its paired success) and must land in the same train/val split.
 EPISODE_KIND_KEY = "episode_kind"
 RESET_ID_KEY = "reset_id"
+# The kinds the generators write, one of each per group.
 EPISODE_KINDS = ("success", "near_success", "random", "stall")
+# A learned policy's episode, recorded by `lerobot-wcm collect-rollouts`. Appended, so that the
+# codes of the generated kinds stay what existing datasets hold.
+ROLLOUT_KIND = "rollout"
+ALL_EPISODE_KINDS = (*EPISODE_KINDS, ROLLOUT_KIND)

@@ -9,6 +9,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,20 +27,26 @@ def bin_path(name: str) -> str:
     return str(Path(sys.executable).parent / name)
 
 
-def run(cmd: list[str], log: Path | None = None) -> None:
-    """Run a command (its output to `log` when given), failing loudly."""
+def run(cmd: list[str], log: Path | None = None, echo: bool = False, single_thread: bool = True) -> None:
+    """Run a command, failing loudly. Its output goes to `log` when given (and to the terminal too
+    with `echo`). `single_thread` pins one intra-op thread per process: with the data-loader worker
+    on the other core, two OpenMP threads contending for 2 cores make small matmuls tens of times
+    slower."""
     shown = [_abbreviate(arg) for arg in cmd]
     print(f"\n$ {shlex.join(shown)}" + (f"  > {log}" if log else ""), flush=True)
-    # One intra-op thread per process: the data-loader worker has the other core, and two OpenMP
-    # threads contending with it for 2 cores make small matmuls tens of times slower.
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"} if single_thread else None
     if log is None:
         subprocess.run(cmd, check=True, env=env)
         return
     log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as f:
-        proc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
-    if proc.returncode:
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        for chunk in iter(lambda: proc.stdout.read1(1 << 16), b""):
+            f.write(chunk)
+            if echo:
+                sys.stdout.buffer.write(chunk)
+                sys.stdout.flush()
+    if proc.wait():
         raise RuntimeError(f"Command failed ({proc.returncode}); the end of {log}:\n{log.read_text()[-3000:]}")
 
 
@@ -50,6 +57,26 @@ def _abbreviate(arg: str, keep: int = 8) -> str:
         return arg
     items = value.strip("[]").split(",")
     return f"{flag}=[{','.join(items[:keep])},...]  # {len(items)} episodes"
+
+
+def make_metaworld_data(data_dir: Path, tasks: list[str], episodes_per_kind: int, image_size: int, repo_id: str) -> tuple[Path, str]:
+    """`make-dataset metaworld` + `label-returns` under data_dir, once: a later call with the same
+    settings reuses the data. Returns the labelled copy's (root, repo_id)."""
+    raw, labelled = data_dir / "raw", data_dir / "labelled"
+    wanted = {"tasks": tasks, "episodes_per_kind": episodes_per_kind, "image_size": image_size, "seed": 0}
+    record = raw / "meta" / "wcm_generation.json"
+    if record.is_file():
+        have = json.loads(record.read_text())["config"]
+        if {k: have[k] for k in wanted} != wanted:
+            raise ValueError(f"{raw} was generated with {have}, not {wanted}: use another output folder.")
+    else:
+        run([bin_path("lerobot-wcm"), "make-dataset", "metaworld", f"--output_dir={raw}", f"--repo_id={repo_id}",
+             f"--tasks=[{','.join(tasks)}]", f"--episodes_per_kind={episodes_per_kind}", f"--image_size={image_size}",
+             "--num_workers=2"])
+    if not labelled.exists():
+        run([bin_path("lerobot-wcm"), "label-returns", f"--dataset.repo_id={repo_id}", f"--dataset.root={raw}",
+             f"--output_dir={labelled}", f"--output_repo_id={repo_id}_returns"])
+    return labelled, f"{repo_id}_returns"
 
 
 def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -76,7 +103,7 @@ def _episodes_flag(episodes: list[int]) -> str:
 def train_critic(
     dataset: Path,
     repo_id: str,
-    episodes: list[int],
+    episodes: list[int] | None,
     overrides: list[str],
     output_dir: Path,
     steps: int,
@@ -84,14 +111,14 @@ def train_critic(
     batch_size: int = 32,
     log: Path | None = None,
 ) -> Path:
-    """`lerobot-train --reward_model.type=wcm` on `episodes`; returns the run directory."""
+    """`lerobot-train --reward_model.type=wcm` on `episodes` (None: all); returns the run directory."""
     run(
         [
             bin_path("lerobot-train"),
             "--reward_model.type=wcm",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={dataset}",
-            f"--dataset.episodes={_episodes_flag(episodes)}",
+            *([f"--dataset.episodes={_episodes_flag(episodes)}"] if episodes is not None else []),
             "--reward_model.text_encoder=null",
             "--reward_model.device=cpu",
             "--reward_model.optimizer_lr=1e-3",
@@ -128,3 +155,12 @@ def eval_critic(
         log,
     )
     return json.loads((Path(output_dir) / "summary.json").read_text())
+
+
+def finish(results: dict, json_path: Path | None, start: float) -> None:
+    """End of a benchmark: report the elapsed time and write the results to `json_path`, if given."""
+    print(f"\nDone in {time.perf_counter() - start:.0f} s.")
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(results, indent=2))
+        print(f"Written to {json_path}")

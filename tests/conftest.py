@@ -69,15 +69,10 @@ def tiny_vit(tmp_path_factory) -> Path:
     return save_tiny_vit(tmp_path_factory.mktemp("models") / "tiny_vit")
 
 
-def lerobot_train(repo_id: str, root: Path, out: Path, steps: int, *flags: str) -> str:
-    """Run a real `lerobot-train --reward_model.type=wcm` on CPU; return its log (stderr)."""
+def run_lerobot_train(out: Path, steps: int, *flags: str) -> str:
+    """Run a real `lerobot-train` on CPU with the given flags; return its log (stderr)."""
     cmd = [
         str(Path(sys.executable).parent / "lerobot-train"),
-        "--reward_model.type=wcm",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        "--reward_model.text_encoder=null",
-        "--reward_model.device=cpu",
         *flags,
         f"--output_dir={out}",
         f"--steps={steps}",
@@ -86,9 +81,17 @@ def lerobot_train(repo_id: str, root: Path, out: Path, steps: int, *flags: str) 
         f"--save_freq={steps}",
         "--seed=0",
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, check=False)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return proc.stderr
+
+
+def lerobot_train(repo_id: str, root: Path, out: Path, steps: int, *flags: str) -> str:
+    """Train a WCM critic with `lerobot-train --reward_model.type=wcm`; return its log."""
+    return run_lerobot_train(
+        out, steps, "--reward_model.type=wcm", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+        "--reward_model.text_encoder=null", "--reward_model.device=cpu", *flags,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -108,3 +111,17 @@ def trained(labelled_dataset, tmp_path_factory) -> Path:
     )
     (out / "train.log").write_text(log)
     return out
+
+
+@pytest.fixture(scope="session")
+def advantages(trained, labelled_dataset, tmp_path_factory) -> Path:
+    """The labelled toy dataset with the trained critic's values and 5-step advantages."""
+    from lerobot_wcm.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.dataset_io import DatasetSource
+
+    before = dir_digest(labelled_dataset)
+    out = tmp_path_factory.mktemp("adv") / "toy_adv"
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("local/toy_returns", str(labelled_dataset)), output_dir=out, n_step=5)
+    path = label_advantages(cfg)
+    assert dir_digest(labelled_dataset) == before
+    return path

@@ -60,19 +60,6 @@ def test_thresholds_per_task_and_global():
     assert (adv[tasks == "a"] > glob["a"]).mean() < 0.05  # task b takes nearly all positives
 
 
-@pytest.fixture(scope="module")
-def advantages(trained, labelled_dataset, tmp_path_factory):
-    from lerobot_wcm.advantages import LabelAdvantagesConfig, label_advantages
-    from lerobot_wcm.dataset_io import DatasetSource
-
-    before = dir_digest(labelled_dataset)
-    out = tmp_path_factory.mktemp("adv") / "toy_adv"
-    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("local/toy_returns", str(labelled_dataset)), output_dir=out, n_step=5)
-    path = label_advantages(cfg)
-    assert dir_digest(labelled_dataset) == before
-    return path
-
-
 def test_labelled_copy_holds_values_advantages_and_report(advantages, trained, labelled_dataset):
     import pandas as pd
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

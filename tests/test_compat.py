@@ -48,3 +48,20 @@ def test_plugin_is_discovered_by_name():
     assert distribution("lerobot_policy_wcm").metadata["Name"] == "lerobot_policy_wcm"
     register_third_party_plugins()
     assert "wcm" in RewardModelConfig.get_known_choices()
+
+
+def test_upstream_sample_weighting_still_lacks_awr_and_is_imported_late():
+    import lerobot_wcm.configuration_wcm  # noqa: F401  (wraps the factory)
+    from lerobot.scripts import lerobot_train
+    from lerobot.utils import sample_weighting
+    from lerobot.utils.sample_weighting import SampleWeightingConfig
+
+    stock = sample_weighting.make_sample_weighter.__wrapped__
+    try:
+        stock(SampleWeightingConfig(type="awr"), None, "cpu")
+    except ValueError as e:
+        assert "Unknown sample weighting type" in str(e)
+    else:  # upstream learned `awr`: drop register_awr_weighting
+        raise AssertionError("LeRobot now knows sample weighting 'awr'")
+    # lerobot-train must look the factory up at call time, after plugin discovery, to see our wrapper.
+    assert "from lerobot.utils.sample_weighting import make_sample_weighter" in inspect.getsource(lerobot_train.train)

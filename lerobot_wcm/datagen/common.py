@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, RESET_ID_KEY, SUCCESS_KEY
+from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, RESET_ID_KEY, SUCCESS_KEY
 from lerobot_wcm.dataset_io import atomic_output_dir
 
 GENERATION_META_FILE = "meta/wcm_generation.json"
@@ -82,7 +82,7 @@ def write_dataset(
     with _no_datasets_progress_bars(), atomic_output_dir(output_dir) as root:
         ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features, root=root, use_videos=False)
         for ep in tqdm(episodes, total=total, desc="Generating episodes", unit="ep"):
-            kind_code = EPISODE_KINDS.index(ep.kind)
+            kind_code = ALL_EPISODE_KINDS.index(ep.kind)
             for t in range(len(ep)):
                 frame = {key: ep.images[key][t] for key in ep.images}
                 frame.update(

@@ -69,10 +69,13 @@ STALL_JITTER = 0.05  # action units; 0.05 moves the hand by about 0.5 mm per ste
 _POLICY_NAME_OVERRIDES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
 
 # Separate random streams for reset states and actors (numpy seed lists that differ only by
-# trailing zeros give the same stream, so a tag goes first).
-_RESET_STREAM, _ACTOR_STREAM = 1, 2
+# trailing zeros give the same stream, so a tag goes first). `collect-rollouts` draws its reset
+# states from a third one, so rollouts never start from the generated episodes' states.
+_RESET_STREAM, _ACTOR_STREAM, ROLLOUT_STREAM = 1, 2, 3
 
-Actor = Callable[[np.ndarray], np.ndarray]
+# (39-D env observation, the frame's rendered image or None when not rendering) -> action.
+# Only a learned policy looks at the image; the scripted actors read the observation.
+Actor = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 
 
 @dataclass
@@ -110,6 +113,17 @@ class _Rollout:
     @property
     def success(self) -> bool:
         return bool(self.successes) and self.successes[-1]
+
+    def to_episode(self, task: str, kind: str, reset_id: int, image_key: str) -> Episode:
+        return Episode(
+            task=task_instruction(task),
+            kind=kind,
+            reset_id=reset_id,
+            images={image_key: np.stack(self.images)},
+            state=np.stack(self.states),
+            action=np.stack(self.actions),
+            success=np.array(self.successes),
+        )
 
 
 def fps(cfg: MetaWorldGenConfig) -> int:
@@ -197,6 +211,12 @@ def _render(env: Any, camera: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def proprio(obs: np.ndarray) -> np.ndarray:
+    """The recorded `observation.state`: hand xyz and gripper of the current frame."""
+    # The 39-D observation repeats the previous frame at 18:36; keep only the current hand state.
+    return obs[:4].astype(np.float32)
+
+
 def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: int, camera: str | None) -> _Rollout:
     """Run `actor` from `obs` until the first env success or `max_steps` frames; render if `camera`.
 
@@ -204,11 +224,11 @@ def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: in
     """
     out = _Rollout([], [], [], [])
     for _ in range(max_steps):
-        if camera is not None:
-            out.images.append(_render(env, camera))
-        # The 39-D observation repeats the previous frame at 18:36; keep only the current hand state.
-        out.states.append(obs[:4].astype(np.float32))
-        action = np.clip(actor(obs), -1.0, 1.0).astype(np.float32)
+        image = _render(env, camera) if camera is not None else None
+        if image is not None:
+            out.images.append(image)
+        out.states.append(proprio(obs))
+        action = np.clip(actor(obs, image), -1.0, 1.0).astype(np.float32)
         for _ in range(repeat):
             obs, _, _, _, info = env.step(action)
             if info["success"]:
@@ -224,7 +244,7 @@ def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: in
 
 
 def _scripted(policy: Any) -> Actor:
-    return policy.get_action
+    return lambda obs, image: policy.get_action(obs)
 
 
 def _near_success(policy: Any, rng: np.random.Generator, attempt: int) -> Actor:
@@ -232,7 +252,7 @@ def _near_success(policy: Any, rng: np.random.Generator, attempt: int) -> Actor:
     scale = 1.0 + 0.5 * attempt
     offset = scale * rng.uniform(*NEAR_OFFSET_RANGE) * direction / np.linalg.norm(direction)
 
-    def act(obs: np.ndarray) -> np.ndarray:
+    def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
         seen = obs.copy()
         seen[4:7] += offset  # first object (handle, button, puck...): where the policy grasps
         seen[36:39] += offset  # goal position
@@ -244,7 +264,7 @@ def _near_success(policy: Any, rng: np.random.Generator, attempt: int) -> Actor:
 def _random(rng: np.random.Generator) -> Actor:
     state = {"left": 0, "action": np.zeros(4)}
 
-    def act(obs: np.ndarray) -> np.ndarray:
+    def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
         # Hold each random action for 5-15 steps: smooth motion, like a (bad) controller.
         if state["left"] == 0:
             state["action"] = rng.uniform(-1.0, 1.0, size=4)
@@ -260,7 +280,7 @@ def _stall(policy: Any, rng: np.random.Generator, success_len: int) -> Actor:
     freeze_at = int(rng.integers(max(1, int(lo * success_len)), max(2, int(hi * success_len))))
     state = {"t": 0, "grip": 0.0}
 
-    def act(obs: np.ndarray) -> np.ndarray:
+    def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
         state["t"] += 1
         if state["t"] <= freeze_at:
             action = policy.get_action(obs)
@@ -416,22 +436,13 @@ def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[E
     results = _run_groups(cfg, groups)
     try:
         for (_, task, _), group in zip(groups, results, strict=True):
-            instruction = task_instruction(task)
             for kind, reset_id, rand_vec, ep in group:
                 if kind != "stall":  # a stall reuses its success's reset state
                     resets.append({"reset_id": reset_id, "task": task, "rand_vec": rand_vec})
                 counts[task][kind]["episodes"] += 1
                 counts[task][kind]["env_successes"] += int(ep.success)
                 meta["intended_success_failures"] += kind == "success" and not ep.success
-                yield Episode(
-                    task=instruction,
-                    kind=kind,
-                    reset_id=reset_id,
-                    images={image_key: np.stack(ep.images)},
-                    state=np.stack(ep.states),
-                    action=np.stack(ep.actions),
-                    success=np.array(ep.successes),
-                )
+                yield ep.to_episode(task, kind, reset_id, image_key)
     finally:
         results.close()  # stops the workers early if writing failed
     if meta["intended_success_failures"]:

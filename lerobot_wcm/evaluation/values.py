@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, EPISODE_SUCCESS_KEY, RETURN_KEY
+from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, EPISODE_SUCCESS_KEY, RETURN_KEY
 from lerobot_wcm.evaluation.metrics import EpisodeValues
 
 if TYPE_CHECKING:
@@ -94,7 +94,7 @@ def episode_values(
                 values=torch.cat(values).numpy(),
                 returns=cols[RETURN_KEY].float().numpy().reshape(-1),
                 success=bool(cols[EPISODE_SUCCESS_KEY].reshape(-1)[0]),
-                kind=EPISODE_KINDS[int(cols[EPISODE_KIND_KEY].reshape(-1)[0])] if has_kind else None,
+                kind=ALL_EPISODE_KINDS[int(cols[EPISODE_KIND_KEY].reshape(-1)[0])] if has_kind else None,
             )
         )
     return out

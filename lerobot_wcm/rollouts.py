@@ -1,0 +1,339 @@
+"""`lerobot-wcm collect-rollouts`: run a trained LeRobot policy in MetaWorld and record its episodes.
+
+    lerobot-wcm collect-rollouts --policy=PATH_OR_HUB_ID --tasks='[drawer-open-v3,button-press-v3]' \
+        --episodes=10 [--seed=0] [--image_size=64] [--camera=corner2] [--max_steps=60] \
+        [--action_repeat=4] [--device=cuda] --output_dir=PATH [--repo_id=local/wcm_rollouts] \
+        [--merge_with.repo_id=REPO --merge_with.root=PATH]
+
+The rollout half of the off-policy loop (train critic -> label advantages -> update policy ->
+collect rollouts -> repeat). Episodes are recorded exactly like the MetaWorld generator's
+(`lerobot_wcm.datagen.metaworld`): same env, camera, image flip, 4-D current-frame proprioception,
+action hold and env-true `next.success`, ending at the first success or `max_steps`. Their episode
+kind is "rollout", so they merge with generated data and go through `label-returns` unchanged.
+The sim flags default to the generator's defaults; they must match the policy's training data.
+
+Seeds: episode i of a task starts from the reset state drawn from
+``numpy.random.default_rng([seed, ROLLOUT_STREAM, crc32(task), i])``. ROLLOUT_STREAM is a tag the
+generator never uses, so rollouts never reuse its reset states, and keying on the task name (not
+its position in --tasks) gives a task the same resets whatever else is evaluated. The reset_id
+column is a 56-bit hash of that key: unique across tasks, seeds and collection rounds, and shared
+only by rollouts from the same reset state. Torch is seeded from it at each episode start, so
+stochastic policies are reproducible too.
+
+Success rates per task and overall go to stdout and to meta/wcm_rollouts.json. With --merge_with
+the output is a new dataset: the previous episodes first, then the rollouts (the previous
+dataset is only read). Without --output_dir nothing is written: the command is then a policy
+evaluator, also available as `evaluate_policy()`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import shutil
+import zlib
+from collections.abc import Iterator
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_wcm.constants import ROLLOUT_KIND
+from lerobot_wcm.datagen import metaworld as mw
+from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
+
+ROLLOUTS_META_FILE = "meta/wcm_rollouts.json"
+STATE_KEY = "observation.state"
+
+
+def _generator_default(name: str) -> Any:
+    """The MetaWorld generator's default for a flag: rollouts look like its data unless told otherwise."""
+    f = next(f for f in fields(mw.MetaWorldGenConfig) if f.name == name)
+    return f.default_factory() if f.default is MISSING else f.default
+
+
+@dataclass
+class CollectRolloutsConfig:
+    # Policy: a lerobot-train output dir, a pretrained_model dir, or a Hub repo id.
+    policy: str
+    # Where the rollouts dataset is written (must not exist); None only evaluates.
+    output_dir: Path | None = None
+    tasks: list[str] = field(default_factory=lambda: _generator_default("tasks"))
+    # Episodes per task.
+    episodes: int = 10
+    seed: int = 0
+    # The sim flags below must match the policy's training data (the generator's defaults).
+    image_size: int = _generator_default("image_size")
+    camera: str = _generator_default("camera")
+    max_steps: int = _generator_default("max_steps")
+    action_repeat: int = _generator_default("action_repeat")
+    repo_id: str = "local/wcm_rollouts"
+    # A previous dataset (e.g. the generated one, or the last round's output): the output then
+    # holds its episodes followed by the new rollouts.
+    merge_with: DatasetSource | None = None
+    # Where the policy runs; None keeps its saved device.
+    device: str | None = None
+
+
+def _sim_config(cfg: CollectRolloutsConfig) -> mw.MetaWorldGenConfig:
+    """The generator config with the same sim settings, for its validation and fps."""
+    keys = ("tasks", "image_size", "camera", "seed", "max_steps", "action_repeat")
+    return mw.MetaWorldGenConfig(output_dir=Path(), **{k: getattr(cfg, k) for k in keys})
+
+
+def _validate(cfg: CollectRolloutsConfig) -> None:
+    mw._validate(_sim_config(cfg))
+    if cfg.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+
+
+def _image_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+def _env_features(cfg: CollectRolloutsConfig) -> dict:
+    """The dataset features: the generator's, for this camera and image size."""
+    size = (cfg.image_size, cfg.image_size)
+    return episode_features({_image_key(cfg.camera): size}, state_dim=4, action_dim=4)
+
+
+def check_policy_fits_env(policy_config: Any, camera: str, image_size: int) -> None:
+    """Raise if the policy reads inputs the env does not give, or gives other shapes than it expects."""
+    provided = {_image_key(camera): (3, image_size, image_size), STATE_KEY: (4,)}
+    needed = {key: tuple(ft.shape) for key, ft in policy_config.input_features.items()}
+    missing = sorted(set(needed) - set(provided))
+    if missing:
+        views = [k.removeprefix("observation.images.") for k in missing if k.startswith("observation.images.")]
+        hint = f" Pass --camera={views[0]} if it was trained on that view." if views else ""
+        raise ValueError(
+            f"The policy needs the input(s) {missing}, which the MetaWorld env does not provide "
+            f"(it gives {sorted(provided)}).{hint}"
+        )
+    wrong = {key: (needed[key], provided[key]) for key in needed if needed[key] != provided[key]}
+    if wrong:
+        raise ValueError(
+            f"Input shapes differ, policy vs env: {wrong}. Set --image_size to the size of the policy's "
+            "training images."
+        )
+    action = policy_config.output_features.get("action")
+    if action is None or tuple(action.shape) != (4,):
+        raise ValueError(f"The policy must output a 4-D MetaWorld action; its action feature is {action}.")
+
+
+def load_policy(name_or_path: str, device: str | None = None) -> tuple[Any, Any, Any]:
+    """A LeRobot policy in eval mode with the pre/post processors saved next to it."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    from lerobot_wcm.loading import resolve_pretrained_dir
+
+    # Plugin policy types (ours: weighted_act, recap_pi05, ...) register on discovery, as in lerobot-eval.
+    register_third_party_plugins()
+    source = resolve_pretrained_dir(name_or_path)
+    config = PreTrainedConfig.from_pretrained(source)
+    if device is not None:
+        config.device = device
+    policy = get_policy_class(config.type).from_pretrained(source, config=config)
+    policy.eval()
+    overrides = {"device_processor": {"device": str(config.device)}}
+    pre, post = make_pre_post_processors(config, pretrained_path=source, preprocessor_overrides=overrides)
+    return policy, pre, post
+
+
+def _policy_actor(policy: Any, pre: Any, post: Any, image_key: str, instruction: str) -> mw.Actor:
+    """The policy as a generator actor: one `select_action` per recorded frame."""
+    import torch
+
+    def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
+        # The batch LeRobot's eval builds from an env observation: float CHW images in [0, 1].
+        batch = {
+            image_key: torch.from_numpy(image).permute(2, 0, 1).float().div(255.0).unsqueeze(0),
+            STATE_KEY: torch.from_numpy(mw.proprio(obs)).unsqueeze(0),
+            "task": [instruction],
+        }
+        with torch.inference_mode():
+            action = post(policy.select_action(pre(batch)))
+        return action.squeeze(0).float().cpu().numpy()
+
+    return act
+
+
+def _reset_key(seed: int, task: str, episode: int) -> list[int]:
+    return [seed, mw.ROLLOUT_STREAM, zlib.crc32(task.encode()), episode]
+
+
+def _reset_id(key: list[int]) -> int:
+    return int.from_bytes(hashlib.blake2b(json.dumps(key).encode(), digest_size=7).digest(), "big")
+
+
+def _rollouts(
+    cfg: CollectRolloutsConfig, policy: Any, pre: Any, post: Any
+) -> Iterator[tuple[str, int, np.ndarray, mw._Rollout]]:
+    """(task, reset_id, rand_vec, rollout) for every episode, task by task."""
+    import torch
+
+    try:
+        for task in cfg.tasks:
+            env = mw._get_env(task, cfg.camera, cfg.image_size)
+            actor = _policy_actor(policy, pre, post, _image_key(cfg.camera), mw.task_instruction(task))
+            for i in range(cfg.episodes):
+                key = _reset_key(cfg.seed, task, i)
+                reset_id = _reset_id(key)
+                rand_vec = mw._draw_reset(env, np.random.default_rng(key))
+                obs = mw._reset(env, rand_vec, cfg.max_steps * cfg.action_repeat)
+                policy.reset()  # drops the previous episode's action queue / observation history
+                torch.manual_seed(reset_id)
+                rollout = mw._rollout(env, obs, actor, cfg.max_steps, cfg.action_repeat, cfg.camera)
+                yield task, reset_id, rand_vec, rollout
+    finally:
+        mw._close_envs()
+
+
+def _summary(episodes: list[dict]) -> dict:
+    n = len(episodes)  # >= 1: every task runs --episodes >= 1
+    successes = sum(ep["success"] for ep in episodes)
+    return {
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n,
+        "mean_length": float(np.mean([ep["length"] for ep in episodes])),
+    }
+
+
+def _report(cfg: CollectRolloutsConfig, episodes: list[dict]) -> dict:
+    settings = {k: v for k, v in asdict(cfg).items() if k not in ("output_dir", "merge_with")}
+    overall = _summary(episodes)
+    return {
+        **settings,
+        "fps": mw.fps(_sim_config(cfg)),
+        "success_rate": overall["success_rate"],  # the benchmark number, also in "overall"
+        "per_task": {t: _summary([ep for ep in episodes if ep["task"] == t]) for t in cfg.tasks},
+        "overall": overall,
+        # Enough to replay any rollout: its reset state, and its actions from the dataset.
+        "rollouts": episodes,
+    }
+
+
+def _as_episodes(rollouts: Iterator, image_key: str, records: list[dict]) -> Iterator[Episode]:
+    """Dataset episodes from rollouts; appends each one's record to `records`."""
+    for task, reset_id, rand_vec, ro in rollouts:
+        record = {"task": task, "reset_id": reset_id, "rand_vec": rand_vec.tolist()}
+        records.append({**record, "success": ro.success, "length": len(ro.actions)})
+        yield ro.to_episode(task, ROLLOUT_KIND, reset_id, image_key)
+
+
+def _check_mergeable(cfg: CollectRolloutsConfig) -> Any:
+    """The metadata of --merge_with, after checking that the rollouts can be appended to it."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.utils.constants import DEFAULT_FEATURES
+
+    src = cfg.merge_with
+    meta = LeRobotDatasetMetadata(src.repo_id, root=src.root, revision=src.revision)
+
+    def spec(features: dict) -> dict:
+        return {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items() if k not in DEFAULT_FEATURES}
+
+    theirs, ours = spec(meta.features), spec(_env_features(cfg))
+    differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+    if differ:
+        raise ValueError(
+            f"Cannot append rollouts to {meta.root}: features {differ} differ (dataset: "
+            f"{ {k: theirs.get(k) for k in differ} }, rollouts: { {k: ours.get(k) for k in differ} }). Merge with "
+            "an unlabelled dataset of the same --camera and --image_size, and label returns after merging."
+        )
+    if meta.fps != mw.fps(_sim_config(cfg)):
+        raise ValueError(
+            f"{meta.root} is at {meta.fps} fps; set --action_repeat={mw.CONTROL_HZ // meta.fps} to match it."
+        )
+    return meta
+
+
+def _merge(previous: Any, part: Path, out: Path, repo_id: str) -> None:
+    """Write `previous` then the rollouts at `part` as one dataset at `out`, with previous's wcm records."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    # merge_datasets() is this call plus loading the result, which we do not need.
+    aggregate_datasets([previous.repo_id, repo_id], repo_id, roots=[Path(previous.root), part], aggr_root=out)
+    for extra in sorted((Path(previous.root) / "meta").glob("wcm_*.json")):
+        if extra.name != Path(ROLLOUTS_META_FILE).name:
+            shutil.copy2(extra, out / "meta" / extra.name)
+
+
+def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
+    """Run the rollouts of `cfg`, write them if `cfg.output_dir` is set; return the success report."""
+    _validate(cfg)
+    previous = None
+    if cfg.output_dir is not None:
+        check_output_dir(cfg.output_dir)
+        if cfg.merge_with is not None:
+            previous = _check_mergeable(cfg)
+            check_output_dir(cfg.output_dir, [previous.root])
+    elif cfg.merge_with is not None:
+        raise ValueError("--merge_with needs an --output_dir for the merged dataset.")
+    policy, pre, post = load_policy(cfg.policy, cfg.device)
+    check_policy_fits_env(policy.config, cfg.camera, cfg.image_size)
+
+    records: list[dict] = []
+    total = len(cfg.tasks) * cfg.episodes
+    episodes = _as_episodes(_rollouts(cfg, policy, pre, post), _image_key(cfg.camera), records)
+    if cfg.output_dir is None:
+        with contextlib.closing(episodes):
+            for _ in tqdm(episodes, total=total, desc="Rollouts", unit="ep"):
+                pass  # running the episodes fills `records`
+        return _report(cfg, records)
+
+    fps = mw.fps(_sim_config(cfg))
+    meta = {"generator": "collect-rollouts", "policy": cfg.policy, "fps": fps}
+    with atomic_output_dir(cfg.output_dir, [Path(previous.root)] if previous else []) as work:
+        # With a merge the rollouts go to a scratch dataset next to the output first; the
+        # staging directory (and the scratch copy with it) is removed either way.
+        part = work if previous is None else work.parent / "rollouts"
+        with contextlib.closing(episodes):
+            write_dataset(part, cfg.repo_id, fps, _env_features(cfg), episodes, total, meta)
+        report = _report(cfg, records)
+        if previous is not None:
+            _merge(previous, part, work, cfg.repo_id)
+            old = Path(previous.root) / ROLLOUTS_META_FILE
+            past = json.loads(old.read_text()) if old.is_file() else None
+            report["merged_with"] = {**asdict(cfg.merge_with), "episodes": previous.total_episodes}
+            report["first_episode_index"] = previous.total_episodes
+            # The reports of the rounds already in the buffer, oldest first.
+            report["previous_rounds"] = [*past.pop("previous_rounds", []), past] if past else []
+        (work / ROLLOUTS_META_FILE).write_text(json.dumps(report, indent=2))
+    return report
+
+
+def evaluate_policy(
+    policy_path: str | Path, tasks: list[str], episodes: int, seed: int = 0, **options: Any
+) -> dict:
+    """Success rates of a policy over `episodes` MetaWorld rollouts per task, seeded by `seed`.
+
+    `options` are further `CollectRolloutsConfig` fields (image_size, camera, max_steps, device...);
+    nothing is written unless `output_dir` is one of them. Returns the report of `collect_rollouts`:
+    report["success_rate"] (overall), report["per_task"][task]["success_rate"], "mean_length", ...
+    """
+    cfg = CollectRolloutsConfig(policy=str(policy_path), tasks=list(tasks), episodes=episodes, seed=seed, **options)
+    return collect_rollouts(cfg)
+
+
+def format_report(report: dict) -> str:
+    rows = [*report["per_task"].items(), ("overall", report["overall"])]
+    width = max(len(name) for name, _ in rows)
+    lines = [f"{'task':<{width}}  episodes  success_rate  mean_length"]
+    lines += [f"{name:<{width}}  {s['episodes']:>8}  {s['success_rate']:>12.3f}  {s['mean_length']:>11.1f}" for name, s in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import draccus
+
+    cfg = draccus.parse(CollectRolloutsConfig, args=argv)
+    report = collect_rollouts(cfg)
+    print(format_report(report))
+    if cfg.output_dir is not None:
+        print(f"Rollouts dataset written to {Path(cfg.output_dir).expanduser().resolve()} ({ROLLOUTS_META_FILE})")

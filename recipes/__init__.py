@@ -1,0 +1,1 @@
+"""Recipe files shipped with lerobot-wcm: `lerobot-wcm recipe <name>` runs recipes/<name>.toml."""
