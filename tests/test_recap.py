@@ -282,7 +282,7 @@ def test_base_model_is_loaded_and_verified(tiny_pi, tokenizer, tmp_path, policy_
 
 @pytest.fixture(scope="module")
 def advantage_dataset(tmp_path_factory) -> Path:
-    """A tiny toy dataset (8 episodes, 96 frames) with a boolean advantage_positive column."""
+    """A tiny toy dataset (8 episodes, 96 frames) with advantage_positive and advantage columns."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.datagen.toy import ToyGenConfig, generate
@@ -293,8 +293,9 @@ def advantage_dataset(tmp_path_factory) -> Path:
     toy = generate(cfg)
     dataset = LeRobotDataset("local/recap_toy", root=toy)
     positive = np.arange(dataset.num_frames) % 3 == 0
-    info = {"dtype": "bool", "shape": [1], "names": None}
-    add = {"advantage_positive": (positive, info)}
+    advantage = np.random.default_rng(0).normal(size=dataset.num_frames).astype(np.float32)
+    add = {"advantage_positive": (positive, {"dtype": "bool", "shape": [1], "names": None}),
+           "advantage": (advantage, {"dtype": "float32", "shape": [1], "names": None})}
     return write_modified_copy(dataset, root / "adv", "local/recap_adv", add=add)
 
 
@@ -325,12 +326,12 @@ def test_lerobot_train_save_reload_act(tiny_pi, tokenizer, advantage_dataset, tm
     torch.manual_seed(0)
     base = tmp_path / "base"
     policy_cls(tiny_config(policy_type, tokenizer)).save_pretrained(base)
-    # --sample_weighting runs the per-sample loss path (forward(batch, reduction="none")).
+    # AWR weighting runs the per-sample loss path (forward(batch, reduction="none")) of a π policy.
     log = lerobot_train_tiny(
         policy_type, advantage_dataset, tokenizer, tmp_path / "out",
-        f"--policy.base_model={base}", "--policy.cfg_beta=1.5", "--sample_weighting.type=uniform",
+        f"--policy.base_model={base}", "--policy.cfg_beta=1.5", "--sample_weighting.type=awr",
     )  # fmt: skip
-    assert "step:3" in log and "loss:" in log
+    assert "step:3" in log and "loss:" in log and "sample_weight_mean_weight" in log
     assert f"weight tensors from {base}" in log  # the base model was loaded and verified
     saved = tmp_path / "out" / "checkpoints" / "last" / "pretrained_model"
     shutil.rmtree(base)  # the checkpoint holds every weight: from_pretrained must not need the base
