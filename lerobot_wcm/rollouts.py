@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from lerobot_wcm.constants import ROLLOUT_KIND
 from lerobot_wcm.datagen import metaworld as mw
-from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.datagen.common import Episode, write_dataset
 from lerobot_wcm.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
 
 ROLLOUTS_META_FILE = "meta/wcm_rollouts.json"
@@ -91,19 +91,9 @@ def _validate(cfg: CollectRolloutsConfig) -> None:
         raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
 
 
-def _image_key(camera: str) -> str:
-    return f"observation.images.{camera}"
-
-
-def _env_features(cfg: CollectRolloutsConfig) -> dict:
-    """The dataset features: the generator's, for this camera and image size."""
-    size = (cfg.image_size, cfg.image_size)
-    return episode_features({_image_key(cfg.camera): size}, state_dim=4, action_dim=4)
-
-
 def check_policy_fits_env(policy_config: Any, camera: str, image_size: int) -> None:
     """Raise if the policy reads inputs the env does not give, or gives other shapes than it expects."""
-    provided = {_image_key(camera): (3, image_size, image_size), STATE_KEY: (4,)}
+    provided = {mw.image_key(camera): (3, image_size, image_size), STATE_KEY: (4,)}
     needed = {key: tuple(ft.shape) for key, ft in policy_config.input_features.items()}
     missing = sorted(set(needed) - set(provided))
     if missing:
@@ -180,7 +170,7 @@ def _rollouts(
     try:
         for task in cfg.tasks:
             env = mw._get_env(task, cfg.camera, cfg.image_size)
-            actor = _policy_actor(policy, pre, post, _image_key(cfg.camera), mw.task_instruction(task))
+            actor = _policy_actor(policy, pre, post, mw.image_key(cfg.camera), mw.task_instruction(task))
             for i in range(cfg.episodes):
                 key = _reset_key(cfg.seed, task, i)
                 reset_id = _reset_id(key)
@@ -238,7 +228,7 @@ def _check_mergeable(cfg: CollectRolloutsConfig) -> Any:
     def spec(features: dict) -> dict:
         return {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items() if k not in DEFAULT_FEATURES}
 
-    theirs, ours = spec(meta.features), spec(_env_features(cfg))
+    theirs, ours = spec(meta.features), spec(mw.dataset_features(cfg.camera, cfg.image_size))
     differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
     if differ:
         raise ValueError(
@@ -280,7 +270,7 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
 
     records: list[dict] = []
     total = len(cfg.tasks) * cfg.episodes
-    episodes = _as_episodes(_rollouts(cfg, policy, pre, post), _image_key(cfg.camera), records)
+    episodes = _as_episodes(_rollouts(cfg, policy, pre, post), mw.image_key(cfg.camera), records)
     if cfg.output_dir is None:
         with contextlib.closing(episodes):
             for _ in tqdm(episodes, total=total, desc="Rollouts", unit="ep"):
@@ -294,7 +284,7 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
         # staging directory (and the scratch copy with it) is removed either way.
         part = work if previous is None else work.parent / "rollouts"
         with contextlib.closing(episodes):
-            write_dataset(part, cfg.repo_id, fps, _env_features(cfg), episodes, total, meta)
+            write_dataset(part, cfg.repo_id, fps, mw.dataset_features(cfg.camera, cfg.image_size), episodes, total, meta)
         report = _report(cfg, records)
         if previous is not None:
             _merge(previous, part, work, cfg.repo_id)

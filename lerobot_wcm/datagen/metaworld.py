@@ -402,11 +402,19 @@ def _generate_group(
     return out
 
 
+def image_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+def dataset_features(camera: str, image_size: int) -> dict:
+    """The features of a MetaWorld dataset (generated or rolled out): one camera, 4-D state and action."""
+    return episode_features({image_key(camera): (image_size, image_size)}, state_dim=4, action_dim=4)
+
+
 def generate(cfg: MetaWorldGenConfig) -> Path:
     """Generate the episodes of `cfg` and write them atomically to `cfg.output_dir`; return it."""
     _validate(cfg)
-    image_key = f"observation.images.{cfg.camera}"
-    features = episode_features({image_key: (cfg.image_size, cfg.image_size)}, state_dim=4, action_dim=4)
+    features = dataset_features(cfg.camera, cfg.image_size)
     total = len(cfg.tasks) * len(EPISODE_KINDS) * cfg.episodes_per_kind
     # _episodes() fills in the per-task counts and reset states while the episodes are written.
     meta = {
@@ -415,7 +423,7 @@ def generate(cfg: MetaWorldGenConfig) -> Path:
         "fps": fps(cfg),
     }
     try:
-        with contextlib.closing(_episodes(cfg, image_key, meta)) as episodes:
+        with contextlib.closing(_episodes(cfg, image_key(cfg.camera), meta)) as episodes:
             return write_dataset(cfg.output_dir, cfg.repo_id, fps(cfg), features, episodes, total, meta)
     finally:
         _close_envs()
