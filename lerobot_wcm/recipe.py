@@ -68,7 +68,7 @@ def load_recipe(path: Path) -> dict:
         raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}.")
     merged = {"vars": {}, "steps": [], "rounds": None}
     for inc in recipe.get("include", []):
-        sub = load_recipe(find_recipe(str(path.parent / inc)) if (path.parent / inc).is_file() else find_recipe(inc))
+        sub = load_recipe(find_recipe(str(path.parent / inc)))  # next to this file, else a shipped one
         merged["vars"].update(sub["vars"])
         merged["steps"] += sub["steps"]
     merged["vars"].update(recipe.get("vars", {}))
