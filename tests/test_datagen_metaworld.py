@@ -119,6 +119,42 @@ def test_stall_shares_reset_with_its_success(episodes):
             assert eps[0][IMAGE_KEY].iloc[0]["bytes"] == eps[1][IMAGE_KEY].iloc[0]["bytes"]
 
 
+def _freeze_steps(episodes: dict[int, pd.DataFrame]) -> list[tuple[int, int]]:
+    """(first frame whose action leaves the scripted one, paired success length) per stall."""
+    by_reset: dict[int, dict[str, pd.DataFrame]] = {}
+    for ep in episodes.values():
+        by_reset.setdefault(int(_col(ep, RESET_ID_KEY)[0, 0]), {})[_kind(ep)] = ep
+    out = []
+    for pair in by_reset.values():
+        if "stall" in pair:
+            stall, success = _col(pair["stall"], "action"), _col(pair["success"], "action")
+            n = len(success)
+            first_diff = int(np.argmax(np.any(stall[:n] != success, axis=1)))
+            out.append((first_diff, n))
+    return out
+
+
+@pytest.mark.parametrize("freeze_range", [(0.2, 0.8), (0.1, 0.3)])
+def test_stall_freezes_in_its_range(freeze_range, dataset, tmp_path):
+    if freeze_range != mw.MetaWorldGenConfig.stall_freeze_range:  # the default is the module dataset
+        dataset = mw.generate(_cfg(tmp_path / "ds", stall_freeze_range=freeze_range))
+    freezes = _freeze_steps(_episodes(_frames(dataset)))
+    assert len(freezes) == 2
+    lo, hi = freeze_range
+    for step, n in freezes:  # the policy runs for `step` frames, then holds still
+        assert max(1, int(lo * n)) <= step < max(int(lo * n) + 1, int(hi * n)), (step, n)
+
+
+def test_stall_freeze_range_from_the_cli_and_checked(tmp_path):
+    import draccus
+
+    cfg = draccus.parse(mw.MetaWorldGenConfig, args=[f"--output_dir={tmp_path / 'x'}", "--stall_freeze_range=[0.2,0.5]"])
+    assert tuple(cfg.stall_freeze_range) == (0.2, 0.5)
+    with pytest.raises(ValueError, match="stall_freeze_range"):
+        mw.generate(_cfg(tmp_path / "out", stall_freeze_range=(0.5, 0.2)))
+    assert not (tmp_path / "out").exists()
+
+
 def test_features_and_lerobot_loading(dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

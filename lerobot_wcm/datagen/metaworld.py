@@ -62,8 +62,6 @@ MAX_ATTEMPTS = 5
 # longer gets near the object. Each redraw widens the range by half (large buttons, handles and
 # doors still succeed at 10 cm).
 NEAR_OFFSET_RANGE = (0.05, 0.10)
-# stall: the freeze step is drawn in this fraction of the paired success episode's length.
-STALL_FREEZE_RANGE = (0.2, 0.8)
 STALL_JITTER = 0.05  # action units; 0.05 moves the hand by about 0.5 mm per step
 # Policy class names that do not follow "Sawyer<CamelTaskName>Policy".
 _POLICY_NAME_OVERRIDES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
@@ -97,6 +95,11 @@ class MetaWorldGenConfig:
     max_steps: int = 60
     # MetaWorld control steps per recorded frame (the action is held); fps = 80 / action_repeat.
     action_repeat: int = 4
+    # stall: the freeze step is drawn uniformly in this fraction [lo, hi) of the paired success
+    # episode's length. The default spreads freezes over the whole approach, so at the
+    # mid-episode AUROC step most stalls have not frozen yet; (0.2, 0.5) freezes all of them
+    # before it, which makes auroc_50 a test of stalls.
+    stall_freeze_range: tuple[float, float] = (0.2, 0.8)
     repo_id: str = "local/wcm_metaworld"
     # Processes that simulate and render while the main process writes; 0 = all in-process.
     # The output does not depend on it.
@@ -275,9 +278,10 @@ def _random(rng: np.random.Generator) -> Actor:
     return act
 
 
-def _stall(policy: Any, rng: np.random.Generator, success_len: int) -> Actor:
-    lo, hi = STALL_FREEZE_RANGE
-    freeze_at = int(rng.integers(max(1, int(lo * success_len)), max(2, int(hi * success_len))))
+def _stall(policy: Any, rng: np.random.Generator, success_len: int, freeze_range: tuple[float, float]) -> Actor:
+    lo, hi = freeze_range
+    first = max(1, int(lo * success_len))
+    freeze_at = int(rng.integers(first, max(first + 1, int(hi * success_len))))
     state = {"t": 0, "grip": 0.0}
 
     def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
@@ -317,6 +321,12 @@ def _validate(cfg: MetaWorldGenConfig) -> None:
         raise ValueError(
             "Need at least one task, episodes_per_kind >= 1, max_steps >= 2, image_size >= 8, "
             f"num_workers >= 0 and an action_repeat that divides {CONTROL_HZ}; got {cfg}"
+        )
+    lo, hi = cfg.stall_freeze_range
+    if not 0.0 <= lo < hi <= 1.0:
+        raise ValueError(
+            f"stall_freeze_range must be [lo, hi] with 0 <= lo < hi <= 1 (fractions of the success "
+            f"length), got {list(cfg.stall_freeze_range)}; for example --stall_freeze_range='[0.2,0.5]'"
         )
 
 
@@ -396,7 +406,7 @@ def _generate_group(
 
         success = run("success", 0, lambda rng, attempt: _scripted(policy))
         n = len(success.actions)  # a failed success ran to max_steps: stall somewhere in it
-        run("stall", 0, lambda rng, attempt: _stall(policy, rng, n))  # same reset state as the success
+        run("stall", 0, lambda rng, attempt: _stall(policy, rng, n, cfg.stall_freeze_range))  # same reset state as the success
         run("near_success", 1, lambda rng, attempt: _near_success(policy, rng, attempt))
         run("random", 2, lambda rng, attempt: _random(rng))
     return out
