@@ -86,8 +86,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int)
     parser.add_argument("--batch_size", type=int, default=32)
     parser.add_argument("--critics", nargs="+", choices=list(CRITICS))
-    parser.add_argument("--train_flags", nargs="*", default=[],
-                        help="extra lerobot-train flags for every critic, e.g. --reward_model.image_size=32")
+    # One flag per --train_flags=...: argparse cannot take values that start with "--" otherwise.
+    parser.add_argument("--train_flags", action="extend", nargs="*", default=[],
+                        help="an extra lerobot-train flag for every critic, e.g. --train_flags=--reward_model.image_size=32 "
+                             "(repeat it for more)")
     args = parser.parse_args()
     episodes = args.episodes_per_kind or (12 if args.quick else 150)
     seeds = args.seeds or ([0, 1] if args.quick else [0, 1, 2])
