@@ -97,8 +97,8 @@ class MetaWorldGenConfig:
     action_repeat: int = 4
     # stall: the freeze step is drawn uniformly in this fraction [lo, hi) of the paired success
     # episode's length. The default spreads freezes over the whole approach, so at the
-    # mid-episode AUROC step most stalls have not frozen yet; (0.2, 0.5) freezes all of them
-    # before it, which makes auroc_50 a test of stalls.
+    # mid-episode AUROC step most stalls have not frozen yet; (0.2, 0.5) freezes each one in
+    # the first half of its success, about where auroc_50 looks (half the median success length).
     stall_freeze_range: tuple[float, float] = (0.2, 0.8)
     repo_id: str = "local/wcm_metaworld"
     # Processes that simulate and render while the main process writes; 0 = all in-process.
