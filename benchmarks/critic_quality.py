@@ -1,6 +1,6 @@
 """Critic quality on MetaWorld: the paper's four critics, WCM's K sweep and λ sweep, several seeds.
 
-    python benchmarks/critic_quality.py [--quick] [--json PATH] [--steps N] [--seeds 0 1 2] \
+    python benchmarks/critic_quality.py [--quick] [--json PATH] [--plot PNG] [--steps N] [--seeds 0 1 2] \
         [--episodes_per_kind 150] [--tasks drawer-open-v3 button-press-v3 door-open-v3] \
         [--critics single_frame wcm ...] [--out_dir outputs/critic_quality] [--train_flags=...]
 
@@ -9,7 +9,7 @@ plus the sweeps below), trained with the same data, steps, batch and seed, and e
 `lerobot-wcm eval-critic` on held-out episodes. Each seed draws its own train/val split by reset
 id (a stall stays with its paired success) and seeds its own training. The table gives mean ± std
 over seeds of the mid-episode matched-step AUROC (auroc_50), of its stall-vs-success part, and of
-the Spearman correlation with the return.
+the Spearman correlation with the return; --plot draws the AUROCs per critic and along each sweep.
 
 Runs are resumable: a (critic, seed) whose summary.json exists under --out_dir is not trained
 again, and the generated data is reused when its generation settings match.
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_wcm.evaluation.plots import pyplot
 from lerobot_wcm.experiment import (
     ABLATIONS,
     eval_critic,
@@ -38,10 +39,10 @@ K = "--reward_model.n_obs_steps"
 CRITICS: dict[str, list[str]] = {
     **ABLATIONS,
     **{f"wcm_k{k}": [f"{K}={k}", f"{LAMBDA}=0.4"] for k in (1, 2, 3, 5)},
-    **{f"wcm_lambda{lam}": [f"{K}=3", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.5, 0.9)},
+    **{f"wcm_lambda{lam}": [f"{K}=3", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.4, 0.5, 0.9)},
 }
 # Sweep points that are one of the four critics: trained once, reported under both names.
-SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0": "history_lambda0"}
+SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0.4": "wcm", "wcm_lambda0": "history_lambda0"}
 MAIN = ("single_frame", "frame_stack", "history_lambda0", "wcm")
 METRICS = ("auroc_50", "auroc_stall", "spearman")
 
@@ -74,10 +75,53 @@ def format_table(results: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
+def panels(names: list[str]) -> dict[str, list[tuple[float, str]]]:
+    """Group critic names for plotting: the K sweep and the λ sweep (sorted by their value), then the rest."""
+    groups: dict[str, list[tuple[float, str]]] = {"critic": [], "K (λ = 0.4)": [], "λ (K = 3)": []}
+    for i, name in enumerate(names):
+        if name.startswith("wcm_k"):
+            groups["K (λ = 0.4)"].append((int(name.removeprefix("wcm_k")), name))
+        elif name.startswith("wcm_lambda"):
+            groups["λ (K = 3)"].append((float(name.removeprefix("wcm_lambda")), name))
+        else:
+            groups["critic"].append((i, name))
+    return {label: sorted(points) for label, points in groups.items() if points}
+
+
+def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
+    """auroc_50 and its stall-vs-success part, mean ± std over seeds: one panel per sweep, one for the rest."""
+    plt = pyplot()
+    groups = panels(list(results))
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.8), sharey=True, squeeze=False)
+    for ax, (label, points) in zip(axes[0], groups.items()):
+        sweep = label != "critic"
+        x = [v for v, _ in points] if sweep else list(range(len(points)))
+        for metric, color in (("auroc_50", "C0"), ("auroc_stall", "C3")):
+            stats = [results[name][metric] for _, name in points]
+            mean = [np.nan if s["mean"] is None else s["mean"] for s in stats]
+            std = [0.0 if s["std"] is None else s["std"] for s in stats]
+            ax.errorbar(x, mean, yerr=std, color=color, marker="o", capsize=3, linestyle="-" if sweep else "none", label=metric)
+        if sweep:
+            ax.set_xticks(x, [f"{v:g}" for v in x])
+        else:
+            ax.set_xticks(x, [name for _, name in points], rotation=25, ha="right", fontsize=8)
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("held-out AUROC, mean ± std over seeds")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke run: 12 episodes/kind, 2 seeds, 100 steps, the four critics")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--plot", type=Path, help="write a PNG of auroc_50 and auroc_stall per critic and along each sweep")
     parser.add_argument("--out_dir", type=Path, default=Path("outputs/critic_quality"))
     parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "button-press-v3", "door-open-v3"])
     parser.add_argument("--episodes_per_kind", type=int)
@@ -117,8 +161,11 @@ def main() -> None:
             per_seed.setdefault(name, []).append(scores(json.loads(summary_file.read_text())))
 
     results = {name: aggregate(per_seed[name]) for name in critics}
-    print(f"\nHeld-out critic quality, {len(args.tasks)} tasks x {episodes} episodes/kind, {steps} steps x "
-          f"{args.batch_size} chunks {' '.join(args.train_flags)}, mean ± std over seeds {seeds}:\n{format_table(results)}")
+    setting = (f"{len(args.tasks)} tasks x {episodes} episodes/kind, {steps} steps x {args.batch_size} chunks "
+               f"{' '.join(args.train_flags)}, seeds {seeds}")
+    print(f"\nHeld-out critic quality, {setting}, mean ± std over seeds:\n{format_table(results)}")
+    if args.plot:
+        print(f"Plot written to {plot_results(results, args.plot, setting)}")
     finish(results, args.json, start)
 
 

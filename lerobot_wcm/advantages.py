@@ -24,6 +24,7 @@ import numpy as np
 
 from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, REWARD_KEY
 from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.evaluation.plots import pyplot
 
 logger = logging.getLogger(__name__)
 
@@ -166,11 +167,7 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
 
 
 def _plot_histogram(advantage: np.ndarray, tasks: np.ndarray, thresholds: dict[str, float], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     bins = np.linspace(advantage.min(), advantage.max() + 1e-9, 60)
     for i, (task, thr) in enumerate(thresholds.items()):

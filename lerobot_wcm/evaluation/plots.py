@@ -26,7 +26,8 @@ KIND_COLORS = {
 VIDEO_TARGET_WIDTH = 256  # small camera frames are upscaled to about this width
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")  # headless: never pick an interactive backend
@@ -57,7 +58,7 @@ def _group(ep: EpisodeValues) -> str:
 
 def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episodes: int = 12) -> Path:
     """Grid of per-episode curves: predicted V (solid) and target G (dashed) against step."""
-    plt = _pyplot()
+    plt = pyplot()
     path = _prepare(path)
     shown = episodes[:max_episodes]
     n = max(len(shown), 1)
@@ -87,7 +88,7 @@ def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episo
 
 def plot_kind_summary(episodes: list[EpisodeValues], path: str | Path) -> Path:
     """Mean ± std of V against absolute step per episode kind (over the episodes still running)."""
-    plt = _pyplot()
+    plt = pyplot()
     path = _prepare(path)
     groups: dict[str, list[np.ndarray]] = {}
     for ep in episodes:
@@ -148,7 +149,7 @@ def write_value_video(
     """MP4 with the camera frame on top and the value curve drawn up to the current step below."""
     import av
 
-    plt = _pyplot()
+    plt = pyplot()
     path = _prepare(path)
     frames = np.asarray(frames)
     values = np.asarray(values, dtype=np.float64).reshape(-1)
