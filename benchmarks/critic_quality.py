@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import textwrap
 import time
 from pathlib import Path
 
@@ -92,7 +93,8 @@ def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
     """auroc_50 and its stall-vs-success part, mean ± std over seeds: one panel per sweep, one for the rest."""
     plt = pyplot()
     groups = panels(list(results))
-    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.8), sharey=True, squeeze=False)
+    width = max(6.0, 4.2 * len(groups))
+    fig, axes = plt.subplots(1, len(groups), figsize=(width, 3.8), sharey=True, squeeze=False)
     for ax, (label, points) in zip(axes[0], groups.items()):
         sweep = label != "critic"
         x = [v for v, _ in points] if sweep else list(range(len(points)))
@@ -109,7 +111,7 @@ def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("held-out AUROC, mean ± std over seeds")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle(textwrap.fill(title, int(width * 14)), fontsize=9)  # about 14 characters per inch at 9 pt
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
