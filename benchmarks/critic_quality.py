@@ -37,10 +37,12 @@ from lerobot_wcm.experiment import (
 
 LAMBDA = "--reward_model.lambda_pred"
 K = "--reward_model.n_obs_steps"
+# What each sweep holds fixed: WCM's own λ and K, so that one point of each sweep is `wcm`.
+K_SWEEP_LAMBDA, LAMBDA_SWEEP_K = 0.4, 3
 CRITICS: dict[str, list[str]] = {
     **ABLATIONS,
-    **{f"wcm_k{k}": [f"{K}={k}", f"{LAMBDA}=0.4"] for k in (1, 2, 3, 5)},
-    **{f"wcm_lambda{lam}": [f"{K}=3", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.4, 0.5, 0.9)},
+    **{f"wcm_k{k}": [f"{K}={k}", f"{LAMBDA}={K_SWEEP_LAMBDA}"] for k in (1, 2, 3, 5)},
+    **{f"wcm_lambda{lam}": [f"{K}={LAMBDA_SWEEP_K}", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.4, 0.5, 0.9)},
 }
 # Sweep points that are one of the four critics: trained once, reported under both names.
 SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0.4": "wcm", "wcm_lambda0": "history_lambda0"}
@@ -78,12 +80,13 @@ def format_table(results: dict[str, dict]) -> str:
 
 def panels(names: list[str]) -> dict[str, list[tuple[float, str]]]:
     """Group critic names for plotting: the K sweep and the λ sweep (sorted by their value), then the rest."""
-    groups: dict[str, list[tuple[float, str]]] = {"critic": [], "K (λ = 0.4)": [], "λ (K = 3)": []}
+    k_label, lambda_label = f"K (λ = {K_SWEEP_LAMBDA:g})", f"λ (K = {LAMBDA_SWEEP_K})"
+    groups: dict[str, list[tuple[float, str]]] = {"critic": [], k_label: [], lambda_label: []}
     for i, name in enumerate(names):
         if name.startswith("wcm_k"):
-            groups["K (λ = 0.4)"].append((int(name.removeprefix("wcm_k")), name))
+            groups[k_label].append((int(name.removeprefix("wcm_k")), name))
         elif name.startswith("wcm_lambda"):
-            groups["λ (K = 3)"].append((float(name.removeprefix("wcm_lambda")), name))
+            groups[lambda_label].append((float(name.removeprefix("wcm_lambda")), name))
         else:
             groups["critic"].append((i, name))
     return {label: sorted(points) for label, points in groups.items() if points}
