@@ -13,7 +13,7 @@ random-motion and stall failures), so plain behaviour cloning imitates failures 
    `bc` (no weights), `single_frame` and `wcm` (`--sample_weighting.type=awr` on that critic's
    advantages);
 4. each policy runs the same `--rollouts` episodes per task in simulation, from reset states that
-   the buffer does not hold (lerobot_wcm.rollouts.evaluate_policy); the success rate is reported.
+   the buffer does not hold (lerobot_wcm.rl.rollouts.evaluate_policy); the success rate is reported.
 
 It prints mean ± std of the success rate over seeds; `--json` writes
 {method: {"success_mean", "success_std", "per_seed"}}. Runs are resumable (finished steps are kept
@@ -85,7 +85,7 @@ def main() -> None:
     out = args.out_dir / f"{len(args.tasks)}tasks_{cfg['episodes_per_kind']}eps_{args.image_size}px"
     start = time.perf_counter()
 
-    from lerobot_wcm.rollouts import evaluate_policy
+    from lerobot_wcm.rl.rollouts import evaluate_policy
 
     data, repo_id = make_metaworld_data(out / "data", args.tasks, cfg["episodes_per_kind"], args.image_size, "local/offpolicy")
     budget = f"critic{cfg['critic_steps']}_policy{cfg['policy_steps']}_bs{args.batch_size}_beta{args.awr_beta}"

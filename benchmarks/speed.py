@@ -31,9 +31,9 @@ CRITIC = dict(text_encoder=None, device="cpu")
 
 
 def make_data(root: Path, episodes_per_kind: int, image_size: int) -> Path:
-    from lerobot_wcm.dataset_io import DatasetSource
-    from lerobot_wcm.datagen.toy import ToyGenConfig, generate
-    from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns
+    from lerobot_wcm.data.datagen.toy import ToyGenConfig, generate
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns
 
     raw = generate(ToyGenConfig(output_dir=root / "raw", episodes_per_kind=episodes_per_kind, image_size=image_size))
     return label_returns(LabelReturnsConfig(dataset=DatasetSource("bench/toy", str(raw)), output_dir=root / "labelled"))
@@ -50,9 +50,9 @@ def train_rate(data: str, chunk_size: int, steps: int, batch_size: int, critic_k
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
-    from lerobot_wcm.processor_wcm import make_wcm_pre_post_processors
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
 
     torch.manual_seed(0)
     meta = LeRobotDatasetMetadata("bench", root=data)
@@ -91,9 +91,9 @@ def latency(data: str, mode: str, n_envs: int, steps: int, compile: bool = False
     import torch
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
-    from lerobot_wcm.streaming import StreamingCritic
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.streaming import StreamingCritic
 
     torch.manual_seed(0)
     meta = LeRobotDatasetMetadata("bench", root=data)
@@ -137,8 +137,8 @@ def save_vit_s16(path: Path) -> Path:
 
 def make_cache(data: str, tower: str, out: Path) -> dict:
     """Run `cache-latents`; return its wall time (a one-off cost, amortised over training)."""
-    from lerobot_wcm.dataset_io import DatasetSource
-    from lerobot_wcm.latents import CacheLatentsConfig, cache_latents
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.latents import CacheLatentsConfig, cache_latents
 
     start = time.perf_counter()
     cache_latents(CacheLatentsConfig(DatasetSource("bench", data), tower, out, batch_size=32))

@@ -9,13 +9,13 @@ import sys
 # subcommand -> (module with a `main(argv)`, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("lerobot_wcm.demo", "CPU demo: generate data, label returns, train and evaluate critics"),
-    "make-dataset": ("lerobot_wcm.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy, metaworld)"),
-    "label-returns": ("lerobot_wcm.label_returns", "write a dataset copy with per-frame returns"),
-    "cache-latents": ("lerobot_wcm.latents", "write a dataset copy with a frozen vision tower's latents per camera"),
-    "label-advantages": ("lerobot_wcm.advantages", "write a dataset copy with a critic's values and N-step advantages"),
-    "eval-critic": ("lerobot_wcm.eval_critic", "value curves, AUROC and videos of a trained critic"),
-    "recipe": ("lerobot_wcm.recipe", "run a recipe (recipes/*.toml): critic, advantages, policy updates, rollouts"),
-    "collect-rollouts": ("lerobot_wcm.rollouts", "run a LeRobot policy in MetaWorld: success rates and a rollouts dataset"),
+    "make-dataset": ("lerobot_wcm.data.datagen.cli", "generate a LeRobotDataset of labelled episodes (toy, metaworld)"),
+    "label-returns": ("lerobot_wcm.data.label_returns", "write a dataset copy with per-frame returns"),
+    "cache-latents": ("lerobot_wcm.data.latents", "write a dataset copy with a frozen vision tower's latents per camera"),
+    "label-advantages": ("lerobot_wcm.data.advantages", "write a dataset copy with a critic's values and N-step advantages"),
+    "eval-critic": ("lerobot_wcm.evaluation.eval_critic", "value curves, AUROC and videos of a trained critic"),
+    "recipe": ("lerobot_wcm.rl.recipe", "run a recipe (recipes/*.toml): critic, advantages, policy updates, rollouts"),
+    "collect-rollouts": ("lerobot_wcm.rl.rollouts", "run a LeRobot policy in MetaWorld: success rates and a rollouts dataset"),
 }
 
 
@@ -38,7 +38,10 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     from lerobot.utils.utils import init_logging
 
+    from lerobot_wcm.compat import apply_workarounds
+
     init_logging()
+    apply_workarounds()
     importlib.import_module(COMMANDS[name][0]).main(rest)
 
 

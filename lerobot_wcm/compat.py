@@ -3,13 +3,17 @@
 1. The preprocessor keeps only observation.*, action, next.*, *_is_pad and a fixed list of
    complementary keys (lerobot/processor/converters.py: _COMPLEMENTARY_KEYS); any other dataset
    column is dropped before `forward`. WCM needs `return`, and the RL recipes need the advantage
-   columns, so they are appended to that list when lerobot_wcm is imported.
+   columns, so `constants.TRAINING_COLUMNS` are appended to that list.
 2. LeRobot's sample-weighting factory (lerobot/utils/sample_weighting.py: make_sample_weighter)
    knows only `rabc` and `uniform`. `register_awr_weighting` wraps it so that
-   `--sample_weighting.type=awr` builds `lerobot_wcm.awr.AWRWeighter`; lerobot-train imports the
+   `--sample_weighting.type=awr` builds `lerobot_wcm.rl.awr.AWRWeighter`; lerobot-train imports the
    factory inside `train()`, after plugin discovery, so it sees the wrapped one.
 3. lerobot-train calls `push_model_to_hub(cfg, state_dict=..., dataset_meta=...)` on reward models,
    whose base class accepts only `cfg`: overridden in `WCMRewardModel.push_model_to_hub`.
+
+`apply_workarounds()` applies 1 and 2. It runs at the plugin's two entry points, the discovery shim
+`lerobot_policy_wcm` (which every LeRobot command imports) and `lerobot_wcm.cli.main`, so no
+configuration module has an import-time side effect beyond registering its type.
 """
 
 from __future__ import annotations
@@ -19,14 +23,12 @@ import functools
 from lerobot.processor import converters
 from lerobot.utils import sample_weighting
 
-from lerobot_wcm.constants import EPISODE_SUCCESS_KEY, RETURN_KEY
-
-EXTRA_COMPLEMENTARY_KEYS = (RETURN_KEY, EPISODE_SUCCESS_KEY, "value", "advantage", "advantage_positive")
+from lerobot_wcm.constants import TRAINING_COLUMNS
 
 
 def keep_wcm_columns() -> None:
     """Let the WCM columns through LeRobot's batch -> transition conversion (idempotent)."""
-    missing = tuple(k for k in EXTRA_COMPLEMENTARY_KEYS if k not in converters._COMPLEMENTARY_KEYS)
+    missing = tuple(k for k in TRAINING_COLUMNS if k not in converters._COMPLEMENTARY_KEYS)
     converters._COMPLEMENTARY_KEYS = converters._COMPLEMENTARY_KEYS + missing
 
 
@@ -39,10 +41,16 @@ def register_awr_weighting() -> None:
     @functools.wraps(stock)
     def make_sample_weighter(config, policy, device, dataset_root=None, dataset_repo_id=None):
         if config is not None and config.type == "awr":
-            from lerobot_wcm.awr import make_awr_weighter
+            from lerobot_wcm.rl.awr import make_awr_weighter
 
             return make_awr_weighter(config, policy, device, dataset_root, dataset_repo_id)
         return stock(config, policy, device, dataset_root=dataset_root, dataset_repo_id=dataset_repo_id)
 
     make_sample_weighter._wcm_awr = True
     sample_weighting.make_sample_weighter = make_sample_weighter
+
+
+def apply_workarounds() -> None:
+    """Apply every LeRobot 0.6.1 workaround (idempotent); called by each entry point."""
+    keep_wcm_columns()
+    register_awr_weighting()

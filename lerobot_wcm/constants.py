@@ -24,3 +24,22 @@ EPISODE_KINDS = ("success", "near_success", "random", "stall")
 # codes of the generated kinds stay what existing datasets hold.
 ROLLOUT_KIND = "rollout"
 ALL_EPISODE_KINDS = (*EPISODE_KINDS, ROLLOUT_KIND)
+
+# Columns written by `label-advantages`, and its record and histogram next to info.json.
+VALUE_KEY = "value"
+ADVANTAGE_KEY = "advantage"
+POSITIVE_KEY = "advantage_positive"
+ADVANTAGES_META_FILE = "meta/wcm_advantages.json"
+ADVANTAGES_PLOT_FILE = "meta/wcm_advantages.png"
+
+# `cache-latents`: the tower's record, and the latent column of a camera
+# (observation.images.top -> observation.latents.top).
+LATENTS_META_FILE = "meta/wcm_latents.json"
+IMAGES_PREFIX = "observation.images."
+LATENTS_PREFIX = "observation.latents."
+
+# `collect-rollouts`: the success report of the rollouts in a dataset.
+ROLLOUTS_META_FILE = "meta/wcm_rollouts.json"
+
+# Non-observation columns that training batches must keep (see lerobot_wcm.compat).
+TRAINING_COLUMNS = (RETURN_KEY, EPISODE_SUCCESS_KEY, VALUE_KEY, ADVANTAGE_KEY, POSITIVE_KEY)

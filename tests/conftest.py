@@ -15,6 +15,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 
+# The plugin's entry point, as lerobot-train and lerobot-eval reach it through discovery: it
+# registers the plugin's types and applies the LeRobot 0.6.1 workarounds (lerobot_wcm.compat).
+import lerobot_policy_wcm  # noqa: E402, F401
+
 
 TRAIN_STEPS = 200
 
@@ -30,7 +34,7 @@ def dir_digest(root: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="session")
 def toy_dataset(tmp_path_factory) -> Path:
-    from lerobot_wcm.datagen.toy import ToyGenConfig, generate
+    from lerobot_wcm.data.datagen.toy import ToyGenConfig, generate
 
     root = tmp_path_factory.mktemp("data") / "toy"
     return generate(ToyGenConfig(output_dir=root, repo_id="local/toy", episodes_per_kind=3, seed=0))
@@ -38,8 +42,8 @@ def toy_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def labelled_dataset(toy_dataset, tmp_path_factory) -> Path:
-    from lerobot_wcm.dataset_io import DatasetSource
-    from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns
 
     out = tmp_path_factory.mktemp("labelled") / "toy_returns"
     cfg = LabelReturnsConfig(
@@ -116,8 +120,8 @@ def trained(labelled_dataset, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def advantages(trained, labelled_dataset, tmp_path_factory) -> Path:
     """The labelled toy dataset with the trained critic's values and 5-step advantages."""
-    from lerobot_wcm.advantages import LabelAdvantagesConfig, label_advantages
-    from lerobot_wcm.dataset_io import DatasetSource
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
 
     before = dir_digest(labelled_dataset)
     out = tmp_path_factory.mktemp("adv") / "toy_adv"

@@ -7,10 +7,9 @@ import math
 
 import numpy as np
 import pytest
-from conftest import dir_digest
 
-from lerobot_wcm.advantages import n_step_advantages, positive_thresholds
-from lerobot_wcm.returns import discounted_returns, episode_rewards
+from lerobot_wcm.data.advantages import n_step_advantages, positive_thresholds
+from lerobot_wcm.data.returns import discounted_returns, episode_rewards
 
 
 def brute_force(values, rewards, n, gamma):
@@ -64,8 +63,8 @@ def test_labelled_copy_holds_values_advantages_and_report(advantages, trained, l
     import pandas as pd
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_wcm.critic.loading import load_critic
     from lerobot_wcm.evaluation.values import episode_values
-    from lerobot_wcm.loading import load_critic
 
     df = pd.concat(pd.read_parquet(f) for f in sorted((advantages / "data").rglob("*.parquet"))).sort_values("index")
     record = json.loads((advantages / "meta" / "wcm_advantages.json").read_text())
@@ -94,8 +93,8 @@ def test_labelled_copy_holds_values_advantages_and_report(advantages, trained, l
 
 
 def test_bad_inputs_are_refused(trained, toy_dataset, labelled_dataset, advantages, tmp_path):
-    from lerobot_wcm.advantages import LabelAdvantagesConfig, label_advantages
-    from lerobot_wcm.dataset_io import DatasetSource
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
 
     def run(root, **kw):
         return label_advantages(LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(root)), output_dir=tmp_path / "o", **kw))

@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import run_lerobot_train
 
-from lerobot_wcm.awr import AWRWeighter, awr_weights, check_per_sample_loss
+from lerobot_wcm.rl.awr import AWRWeighter, awr_weights, check_per_sample_loss
 
 
 def test_weights_are_exp_of_advantage_over_beta_clipped_at_w_max():
@@ -56,7 +56,7 @@ def _act_batch(pad_from: int | None = None) -> dict:
 
 
 def test_weighted_act_per_sample_loss_matches_the_stock_loss():
-    import lerobot_wcm.weighted.configuration_weighted  # noqa: F401  (registers weighted_act)
+    import lerobot_wcm.rl.weighted.configuration_weighted  # noqa: F401  (registers weighted_act)
 
     policy, batch = _act("weighted_act"), _act_batch()
     policy.train()
@@ -77,7 +77,7 @@ def test_weighted_act_per_sample_loss_matches_the_stock_loss():
 def test_policies_without_a_per_sample_loss_are_refused_by_name():
     with pytest.raises(ValueError, match="Policy 'act' has no per-sample loss.*weighted_act"):
         check_per_sample_loss(_act("act"))
-    import lerobot_wcm.weighted.configuration_weighted  # noqa: F401
+    import lerobot_wcm.rl.weighted.configuration_weighted  # noqa: F401
 
     check_per_sample_loss(_act("weighted_act"))
 
@@ -110,7 +110,6 @@ def test_awr_trains_weighted_act_through_lerobot_train(advantages, tmp_path):
 def test_awr_errors_name_the_fix(advantages, labelled_dataset, tmp_path):
     from lerobot.utils.sample_weighting import SampleWeightingConfig, make_sample_weighter
 
-    import lerobot_wcm.configuration_wcm  # noqa: F401  (registers the awr type)
 
     policy = _act("weighted_act")
     cfg = SampleWeightingConfig(type="awr", extra_params={"temperature": 1.0})

@@ -25,7 +25,7 @@ def test_make_dataset_toy_is_deterministic(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, RESET_ID_KEY
-    from lerobot_wcm.datagen.cli import main
+    from lerobot_wcm.data.datagen.cli import main
 
     for name in ("a", "b"):
         main(["toy", f"--output_dir={tmp_path / name}", "--episodes_per_kind=1", "--seed=3"])

@@ -6,24 +6,47 @@ If LeRobot fixes one of these upstream, the matching test fails: drop the workar
 from __future__ import annotations
 
 import inspect
+import subprocess
+import sys
 
 import torch
 
+from lerobot_wcm.constants import TRAINING_COLUMNS
+
+
+def _fresh_python(code: str) -> str:
+    """Run code in an interpreter that has not imported the plugin (discovery is not triggered)."""
+    return subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip()
+
 
 def test_return_column_survives_the_preprocessor_conversion():
-    import lerobot_wcm.configuration_wcm  # noqa: F401  (applies the workaround)
     from lerobot.processor.converters import batch_to_transition, transition_to_batch
 
-    batch = {"observation.state": torch.zeros(2, 3), "return": torch.ones(2), "advantage": torch.ones(2), "task": ["a", "b"]}
+    batch = {"observation.state": torch.zeros(2, 3), "task": ["a", "b"]}
+    batch |= {key: torch.arange(2.0) + i for i, key in enumerate(TRAINING_COLUMNS)}
     out = transition_to_batch(batch_to_transition(batch))
-    assert torch.equal(out["return"], batch["return"]) and torch.equal(out["advantage"], batch["advantage"])
+    for key in TRAINING_COLUMNS:
+        assert torch.equal(out[key], batch[key]), key
 
 
 def test_upstream_still_drops_unknown_columns():
-    from lerobot.processor import converters
+    # In a process that never imported lerobot_wcm, LeRobot's own key list has none of our columns.
+    stock = _fresh_python(
+        "from lerobot.processor import converters; print(','.join(converters._COMPLEMENTARY_KEYS))"
+    ).split(",")
+    assert not set(TRAINING_COLUMNS) & set(stock)  # upstream keeps none: our extension is still needed
 
-    stock = [k for k in converters._COMPLEMENTARY_KEYS if k not in ("return", "episode_success", "value", "advantage", "advantage_positive")]
-    assert "return" not in stock  # upstream has no such key: our extension is still needed
+
+def test_workarounds_are_applied_by_the_entry_points_not_by_imports():
+    # Importing the configuration (and the model) has no side effect; the shim and the CLI apply them.
+    probe = (
+        "from lerobot.processor import converters; from lerobot.utils import sample_weighting as sw; "
+        "print('return' in converters._COMPLEMENTARY_KEYS, getattr(sw.make_sample_weighter, '_wcm_awr', False))"
+    )
+    assert _fresh_python("import lerobot_wcm.critic.modeling_wcm; " + probe) == "False False"
+    assert _fresh_python("import lerobot_policy_wcm; " + probe) == "True True"
+    cli = "import sys; from lerobot_wcm.cli import main; sys.argv = ['lerobot-wcm', 'demo', '--help']\ntry: main()\nexcept SystemExit: pass\n"
+    assert _fresh_python(cli + probe).splitlines()[-1] == "True True"
 
 
 def test_upstream_reward_push_signature_still_needs_the_override():
@@ -33,7 +56,7 @@ def test_upstream_reward_push_signature_still_needs_the_override():
     assert "state_dict" not in inspect.signature(PreTrainedRewardModel.push_model_to_hub).parameters
     assert "push_model_to_hub(cfg, state_dict=" in inspect.getsource(lerobot_train)
 
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     params = inspect.signature(WCMRewardModel.push_model_to_hub).parameters
     assert {"state_dict", "dataset_meta"} <= set(params)
@@ -51,7 +74,6 @@ def test_plugin_is_discovered_by_name():
 
 
 def test_upstream_sample_weighting_still_lacks_awr_and_is_imported_late():
-    import lerobot_wcm.configuration_wcm  # noqa: F401  (wraps the factory)
     from lerobot.scripts import lerobot_train
     from lerobot.utils import sample_weighting
     from lerobot.utils.sample_weighting import SampleWeightingConfig

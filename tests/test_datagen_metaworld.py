@@ -15,7 +15,7 @@ import pandas as pd  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
 from lerobot_wcm.constants import EPISODE_KIND_KEY, EPISODE_KINDS, RESET_ID_KEY, SUCCESS_KEY  # noqa: E402
-from lerobot_wcm.datagen import metaworld as mw  # noqa: E402
+from lerobot_wcm.data.datagen import metaworld as mw  # noqa: E402
 
 # button-press: the shortest scripted successes (14-17 frames at the default action_repeat of 4),
 # so a short max_steps still has them.

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from lerobot_wcm.dataset_io import DatasetSource
-from lerobot_wcm.eval_critic import main
+from lerobot_wcm.data.dataset_io import DatasetSource
+from lerobot_wcm.evaluation.eval_critic import main
 
 KEYS = {"mse", "mae", "pearson", "spearman", "auroc_25", "auroc_50", "auroc_75", "auroc_last", "auroc_by_kind", "monotonicity", "td_error"}
 
@@ -25,7 +25,7 @@ def test_writes_summary_plots_and_videos(trained, labelled_dataset, tmp_path):
 
 
 def test_dataset_without_returns_is_refused(trained, toy_dataset, tmp_path):
-    from lerobot_wcm.eval_critic import EvalCriticConfig, evaluate_critic
+    from lerobot_wcm.evaluation.eval_critic import EvalCriticConfig, evaluate_critic
 
     cfg = EvalCriticConfig(critic=str(trained), dataset=DatasetSource("local/toy", str(toy_dataset)), output_dir=tmp_path / "e")
     with pytest.raises(ValueError, match="label-returns"):
@@ -36,7 +36,7 @@ def test_critic_cameras_missing_from_dataset_is_refused(trained, labelled_datase
     from lerobot.datasets.dataset_tools import remove_feature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_wcm.eval_critic import EvalCriticConfig, evaluate_critic
+    from lerobot_wcm.evaluation.eval_critic import EvalCriticConfig, evaluate_critic
 
     no_cam = tmp_path / "no_cam"
     remove_feature(LeRobotDataset("x", root=labelled_dataset), "observation.images.top", output_dir=no_cam, repo_id="x")
@@ -51,8 +51,8 @@ def test_episode_values_equal_the_per_frame_k_window_values(trained, labelled_da
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_wcm.critic.loading import load_critic
     from lerobot_wcm.evaluation.values import episode_values
-    from lerobot_wcm.loading import load_critic
 
     critic, pre = load_critic(trained)
     episodes = [0, 3, 7]

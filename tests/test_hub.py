@@ -13,7 +13,7 @@ from test_model import TASKS, make_batch, make_critic
 
 
 def test_card_has_metadata_and_a_usage_snippet():
-    from lerobot_wcm.hub import render_model_card
+    from lerobot_wcm.critic.hub import render_model_card
 
     critic = make_critic(lambda_pred=0.3, eta_sigreg=0.09, n_obs_steps=5)
     card = render_model_card(critic.config, dataset_repo_id="me/toy_returns", repo_id="me/wcm")
@@ -32,7 +32,7 @@ def test_card_has_metadata_and_a_usage_snippet():
 
 def _snapshot(critic, tmp_path: Path, repo_id: str) -> Path:
     """Lay out a Hub cache entry for repo_id exactly as huggingface_hub does after a download."""
-    from lerobot_wcm.processor_wcm import make_wcm_pre_post_processors
+    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
 
     commit = "0" * 40
     repo_dir = tmp_path / "hub" / f"models--{repo_id.replace('/', '--')}"
@@ -48,7 +48,7 @@ def _snapshot(critic, tmp_path: Path, repo_id: str) -> Path:
 def test_load_by_repo_id_goes_through_the_hub_download_path(tmp_path, monkeypatch):
     import huggingface_hub.constants as hf_constants
 
-    from lerobot_wcm.loading import load_critic
+    from lerobot_wcm.critic.loading import load_critic
 
     critic = make_critic()
     cache = _snapshot(critic, tmp_path, "me/wcm")

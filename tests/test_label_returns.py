@@ -9,8 +9,8 @@ import pytest
 from conftest import dir_digest
 
 from lerobot_wcm.constants import RETURNS_META_FILE
-from lerobot_wcm.dataset_io import DatasetSource
-from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns, main
+from lerobot_wcm.data.dataset_io import DatasetSource
+from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns, main
 
 
 def _cfg(root, out, **kw) -> LabelReturnsConfig:
@@ -24,7 +24,7 @@ def _frames(root):
 
 
 def test_columns_match_the_definition(labelled_dataset, toy_dataset):
-    from lerobot_wcm.returns import ReturnDefinition
+    from lerobot_wcm.data.returns import ReturnDefinition
 
     frames = _frames(labelled_dataset)
     record = json.loads((labelled_dataset / RETURNS_META_FILE).read_text())
@@ -118,7 +118,7 @@ def test_errors_leave_the_input_untouched(case, error, match, toy_dataset, label
 def test_dataset_with_no_episodes_is_refused(tmp_path):
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
-    from lerobot_wcm.datagen.common import episode_features
+    from lerobot_wcm.data.datagen.common import episode_features
 
     root = tmp_path / "empty"
     LeRobotDatasetMetadata.create(repo_id="x", fps=10, features=episode_features({}, 2, 2), root=root, use_videos=False)

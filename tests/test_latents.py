@@ -12,8 +12,8 @@ from conftest import dir_digest
 
 @pytest.fixture(scope="module")
 def cache(labelled_dataset, tiny_vit, tmp_path_factory) -> Path:
-    from lerobot_wcm.dataset_io import DatasetSource
-    from lerobot_wcm.latents import CacheLatentsConfig, cache_latents
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.latents import CacheLatentsConfig, cache_latents
 
     before = dir_digest(labelled_dataset)
     out = tmp_path_factory.mktemp("latents") / "toy_latents"
@@ -36,8 +36,8 @@ def _meta(root: Path):
 
 
 def _critic(tower: Path, meta, **kw):
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     torch.manual_seed(0)
     cfg = WCMConfig(
@@ -51,8 +51,8 @@ def test_cache_holds_the_towers_features_and_no_images(cache, labelled_dataset, 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.constants import RETURNS_META_FILE
-    from lerobot_wcm.encoders import HFVisionTower
-    from lerobot_wcm.latents import read_latent_meta
+    from lerobot_wcm.critic.encoders import HFVisionTower
+    from lerobot_wcm.data.latents import read_latent_meta
 
     meta = _meta(cache)
     assert "observation.latents.top" in meta.features and "observation.images.top" not in meta.features
@@ -80,7 +80,7 @@ def test_critic_on_latents_equals_critic_on_images(cache, labelled_dataset, tiny
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_wcm.processor_wcm import make_wcm_pre_post_processors
+    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
 
     cached = _critic(tiny_vit, _meta(cache))
     assert cached.config.latent_features == {"observation.images.top": "observation.latents.top"}
@@ -116,16 +116,16 @@ def test_cache_from_another_tower_is_refused(cache, tmp_path):
 
 
 def test_cache_needs_a_frozen_hf_critic(cache):
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     with pytest.raises(ValueError, match="vision_pretrained_name="):
         WCMRewardModel(WCMConfig(text_encoder=None, device="cpu"), dataset_meta=_meta(cache))
 
 
 def test_bad_cache_requests(cache, labelled_dataset, tiny_vit, tmp_path):
-    from lerobot_wcm.dataset_io import DatasetSource
-    from lerobot_wcm.latents import CacheLatentsConfig, cache_latents
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.latents import CacheLatentsConfig, cache_latents
 
     def run(root, **kw):
         cfg = CacheLatentsConfig(DatasetSource("local/x", str(root)), str(tiny_vit), tmp_path / f"out{len(kw)}", **kw)
@@ -147,7 +147,7 @@ def test_lerobot_train_on_the_cache(cache, tiny_vit, tmp_path):
              "--reward_model.freeze_vision_encoder=true", "--reward_model.dim_model=32", "--reward_model.n_heads=2",
              "--batch_size=8"]
     lerobot_train("local/toy_latents", cache, out, 4, *flags)
-    from lerobot_wcm.loading import load_critic
+    from lerobot_wcm.critic.loading import load_critic
 
     critic, _ = load_critic(out / "checkpoints" / "last" / "pretrained_model")
     assert critic.config.latent_features == {"observation.images.top": "observation.latents.top"}

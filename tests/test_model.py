@@ -6,10 +6,10 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
-from lerobot_wcm.configuration_wcm import WCMConfig
-from lerobot_wcm.modeling_wcm import WCMRewardModel
-from lerobot_wcm.returns import ReturnDefinition
-from lerobot_wcm.sigreg import SIGReg
+from lerobot_wcm.critic.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
+from lerobot_wcm.critic.sigreg import SIGReg
+from lerobot_wcm.data.returns import ReturnDefinition
 
 TASKS = ["reach the red target", "reach the blue target"]
 CAMS = ["observation.images.front", "observation.images.wrist"]
@@ -126,7 +126,7 @@ def test_padding_at_episode_start_is_ignored():
 
 
 def test_window_returns_step_forward_on_the_raw_scale():
-    from lerobot_wcm.returns import discounted_returns, episode_rewards
+    from lerobot_wcm.data.returns import discounted_returns, episode_rewards
 
     rd = ReturnDefinition(gamma=0.5, c_fail=dict.fromkeys(TASKS, 10.0), raw_min=dict.fromkeys(TASKS, -20.0), raw_max=dict.fromkeys(TASKS, 0.0))
     critic = make_critic(return_definition=rd)

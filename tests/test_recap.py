@@ -18,9 +18,9 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from safetensors.torch import load_file, save_file
 from tiny_models import TINY_PI_FLAGS, patch_tiny_pi, save_tiny_bpe_tokenizer
 
-from lerobot_wcm.recap.configuration_recap import RecapPI0Config, RecapPI05Config
-from lerobot_wcm.recap.modeling_recap import RecapPI0Policy, RecapPI05Policy, guided_denoising
-from lerobot_wcm.recap.processor_recap import (
+from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
+from lerobot_wcm.rl.recap.modeling_recap import RecapPI0Policy, RecapPI05Policy, guided_denoising
+from lerobot_wcm.rl.recap.processor_recap import (
     UNCONDITIONAL_ATTENTION_MASK,
     UNCONDITIONAL_TOKENS,
     AdvantageIndicatorStep,
@@ -285,8 +285,8 @@ def advantage_dataset(tmp_path_factory) -> Path:
     """A tiny toy dataset (8 episodes, 96 frames) with advantage_positive and advantage columns."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_wcm.datagen.toy import ToyGenConfig, generate
-    from lerobot_wcm.dataset_io import write_modified_copy
+    from lerobot_wcm.data.datagen.toy import ToyGenConfig, generate
+    from lerobot_wcm.data.dataset_io import write_modified_copy
 
     root = tmp_path_factory.mktemp("recap_data")
     cfg = ToyGenConfig(output_dir=root / "toy", repo_id="local/recap_toy", episodes_per_kind=1, max_steps=12)

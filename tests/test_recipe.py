@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_wcm.cli import COMMANDS
-from lerobot_wcm.recipe import SHIPPED, apply_overrides, expand, find_recipe, load_recipe, run_recipe
+from lerobot_wcm.rl.recipe import SHIPPED, apply_overrides, expand, find_recipe, load_recipe, run_recipe
 
 PY = shlex.quote(sys.executable)
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from lerobot_wcm.returns import ReturnDefinition, compute_returns, discounted_returns, episode_rewards
+from lerobot_wcm.data.returns import ReturnDefinition, compute_returns, discounted_returns, episode_rewards
 
 
 def test_success_rewards_and_returns():

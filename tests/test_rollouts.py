@@ -15,10 +15,10 @@ pytest.importorskip("metaworld")
 from conftest import dir_digest, run_lerobot_train  # noqa: E402
 from test_datagen_metaworld import _col, _episodes, _frames  # noqa: E402
 
-from lerobot_wcm import rollouts  # noqa: E402
 from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, RESET_ID_KEY, ROLLOUT_KIND, SUCCESS_KEY  # noqa: E402
-from lerobot_wcm.datagen import metaworld as mw  # noqa: E402
-from lerobot_wcm.dataset_io import DatasetSource  # noqa: E402
+from lerobot_wcm.data.datagen import metaworld as mw  # noqa: E402
+from lerobot_wcm.data.dataset_io import DatasetSource  # noqa: E402
+from lerobot_wcm.rl import rollouts  # noqa: E402
 
 TASK = "button-press-v3"  # the shortest scripted successes: a short max_steps still has them
 MAX_STEPS = 25
@@ -159,7 +159,7 @@ def test_successful_policy_stops_at_first_success(policy, tmp_path, monkeypatch)
 
 @pytest.mark.slow
 def test_merge_appends_rollouts_and_leaves_the_input_untouched(collected, generated, policy, tmp_path):
-    from lerobot_wcm.label_returns import LabelReturnsConfig, label_returns
+    from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns
 
     before = dir_digest(generated)
     merged = tmp_path / "merged"

@@ -6,7 +6,7 @@ import pytest
 import torch
 from test_model import make_critic
 
-from lerobot_wcm.streaming import StreamingCritic
+from lerobot_wcm.critic.streaming import StreamingCritic
 
 CAM, STATE = "observation.images.front", "observation.state"
 

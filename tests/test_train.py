@@ -9,7 +9,6 @@ import pytest
 import torch
 
 
-
 def _batches(critic, root: Path, n: int = 4, batch_size: int = 32):
     """Fixed, preprocessed training batches (the same windows lerobot-train builds)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -39,8 +38,8 @@ def test_checkpoint_has_weights_config_processors_and_return_definition(trained)
 
 
 def test_training_beats_the_untrained_critic_and_the_mean_baseline(trained, labelled_dataset):
-    from lerobot_wcm.loading import load_critic
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     critic, pre = load_critic(trained)
     torch.manual_seed(0)
@@ -62,8 +61,8 @@ def test_training_beats_the_untrained_critic_and_the_mean_baseline(trained, labe
 
 
 def test_from_pretrained_round_trip_is_bit_exact(trained, labelled_dataset, tmp_path):
-    from lerobot_wcm.loading import load_critic
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     critic, pre = load_critic(trained)
     batch = pre(_batches(critic, labelled_dataset, n=1)[0])
@@ -78,8 +77,8 @@ def test_from_pretrained_round_trip_is_bit_exact(trained, labelled_dataset, tmp_
 def test_mismatched_checkpoint_config_is_refused(trained):
     from lerobot.configs.rewards import RewardModelConfig
 
-    from lerobot_wcm.loading import resolve_pretrained_dir
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.loading import resolve_pretrained_dir
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     path = resolve_pretrained_dir(trained)
     config = RewardModelConfig.from_pretrained(path)

@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.processor import PolicyProcessorPipeline
 
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
 
 def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:

@@ -6,7 +6,7 @@ from typing import Any
 
 from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
-from lerobot_wcm.weighted.configuration_weighted import WeightedACTConfig
+from lerobot_wcm.rl.weighted.configuration_weighted import WeightedACTConfig
 
 
 def make_weighted_act_pre_post_processors(config: WeightedACTConfig, dataset_stats: dict | None = None) -> tuple[Any, Any]:

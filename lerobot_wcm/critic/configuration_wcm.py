@@ -8,13 +8,7 @@ from lerobot.configs import FeatureType, NormalizationMode
 from lerobot.configs.rewards import RewardModelConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_wcm.compat import keep_wcm_columns, register_awr_weighting
-from lerobot_wcm.returns import ReturnDefinition
-
-# Every path that builds a WCM critic or its processors, or trains on its labels, imports this
-# module first (lerobot-train through the lerobot_policy_wcm discovery shim).
-keep_wcm_columns()
-register_awr_weighting()
+from lerobot_wcm.data.returns import ReturnDefinition
 
 VISION_ENCODERS = ("cnn", "vit", "hf")
 TRUNKS = ("transformer", "frame_stack")

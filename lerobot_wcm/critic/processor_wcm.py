@@ -15,7 +15,7 @@ from lerobot.processor import (
     transition_to_policy_action,
 )
 
-from lerobot_wcm.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.configuration_wcm import WCMConfig
 
 
 def make_wcm_pre_post_processors(

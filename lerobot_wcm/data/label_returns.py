@@ -27,8 +27,8 @@ from lerobot_wcm.constants import (
     REWARD_KEY,
     SUCCESS_CANDIDATES,
 )
-from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
-from lerobot_wcm.returns import ReturnDefinition, compute_returns
+from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.data.returns import ReturnDefinition, compute_returns
 
 logger = logging.getLogger(__name__)
 NEW_COLUMNS = (RETURN_KEY, RETURN_RAW_KEY, REWARD_KEY, EPISODE_SUCCESS_KEY)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from lerobot.processor import PolicyProcessorPipeline
 
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
 
 def resolve_pretrained_dir(path: str | Path) -> str:
@@ -27,8 +27,8 @@ def load_critic(
     from lerobot.configs.rewards import RewardModelConfig
     from lerobot.processor import PolicyProcessorPipeline
 
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     source = resolve_pretrained_dir(name_or_path)
     # Parse through the base class: the saved config carries its "type" for the registry.

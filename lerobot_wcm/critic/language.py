@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from lerobot_wcm.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.configuration_wcm import WCMConfig
 
 
 class TextConditioner(nn.Module):

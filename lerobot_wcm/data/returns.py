@@ -9,9 +9,13 @@ always be mapped back to raw returns.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
+
+from lerobot_wcm.constants import RETURNS_META_FILE
 
 
 @dataclass
@@ -62,6 +66,12 @@ class ReturnDefinition:
     @classmethod
     def from_dict(cls, d: dict) -> ReturnDefinition:
         return cls(**d)
+
+
+def read_return_definition(root: str | Path) -> ReturnDefinition | None:
+    """The return definition a labelled dataset was written with (meta/wcm_returns.json), if any."""
+    path = Path(root) / RETURNS_META_FILE
+    return ReturnDefinition.from_dict(json.loads(path.read_text())["definition"]) if path.is_file() else None
 
 
 def episode_rewards(length: int, success: bool, c_fail: float) -> np.ndarray:

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_wcm.constants import EPISODE_KINDS
-from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.data.datagen.common import Episode, episode_features, write_dataset
 
 logger = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.data.datagen.common import Episode, episode_features, write_dataset
 
 TASKS = {"reach the red target": (220, 40, 40), "reach the blue target": (40, 80, 220)}
 CAMERA = "observation.images.top"

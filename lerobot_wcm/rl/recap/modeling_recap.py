@@ -25,8 +25,8 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
-from lerobot_wcm.recap.configuration_recap import RecapPI0Config, RecapPI05Config
-from lerobot_wcm.recap.processor_recap import UNCONDITIONAL_ATTENTION_MASK, UNCONDITIONAL_TOKENS
+from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
+from lerobot_wcm.rl.recap.processor_recap import UNCONDITIONAL_ATTENTION_MASK, UNCONDITIONAL_TOKENS
 
 logger = logging.getLogger(__name__)
 P = TypeVar("P", bound="RecapPolicyMixin")

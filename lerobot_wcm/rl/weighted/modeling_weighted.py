@@ -6,7 +6,7 @@ import torch
 from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.utils.constants import ACTION, OBS_IMAGES
 
-from lerobot_wcm.weighted.configuration_weighted import WeightedACTConfig
+from lerobot_wcm.rl.weighted.configuration_weighted import WeightedACTConfig
 
 
 class WeightedACTPolicy(ACTPolicy):

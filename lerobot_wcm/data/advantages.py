@@ -22,15 +22,21 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, REWARD_KEY
-from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.constants import (
+    ADVANTAGE_KEY,
+    ADVANTAGES_META_FILE,
+    ADVANTAGES_PLOT_FILE,
+    ALL_EPISODE_KINDS,
+    EPISODE_KIND_KEY,
+    POSITIVE_KEY,
+    REWARD_KEY,
+    VALUE_KEY,
+)
+from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
 from lerobot_wcm.evaluation.plots import pyplot
 
 logger = logging.getLogger(__name__)
 
-ADVANTAGES_META_FILE = "meta/wcm_advantages.json"
-ADVANTAGES_PLOT_FILE = "meta/wcm_advantages.png"
-VALUE_KEY, ADVANTAGE_KEY, POSITIVE_KEY = "value", "advantage", "advantage_positive"
 THRESHOLDS = ("per_task", "global")
 
 
@@ -94,8 +100,8 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_wcm.critic.loading import load_critic
     from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_values
-    from lerobot_wcm.loading import load_critic
 
     _validate(cfg)
     src = cfg.dataset

@@ -12,7 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, RESET_ID_KEY, SUCCESS_KEY
-from lerobot_wcm.dataset_io import atomic_output_dir
+from lerobot_wcm.data.dataset_io import atomic_output_dir
 
 GENERATION_META_FILE = "meta/wcm_generation.json"
 

@@ -24,14 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_wcm.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.constants import IMAGES_PREFIX, LATENTS_META_FILE, LATENTS_PREFIX
+from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
 
 logger = logging.getLogger(__name__)
-
-LATENTS_META_FILE = "meta/wcm_latents.json"
-IMAGES_PREFIX = "observation.images."
-LATENTS_PREFIX = "observation.latents."
-
 
 def latent_key(camera_key: str) -> str:
     """`observation.images.top` -> `observation.latents.top`. The `observation.` prefix is what
@@ -70,7 +66,7 @@ def cache_latents(cfg: CacheLatentsConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    from lerobot_wcm.encoders import HFVisionTower
+    from lerobot_wcm.critic.encoders import HFVisionTower
 
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
     check_output_dir(cfg.output_dir, [meta.root])

@@ -7,7 +7,7 @@
 
 The rollout half of the off-policy loop (train critic -> label advantages -> update policy ->
 collect rollouts -> repeat). Episodes are recorded exactly like the MetaWorld generator's
-(`lerobot_wcm.datagen.metaworld`): same env, camera, image flip, 4-D current-frame proprioception,
+(`lerobot_wcm.data.datagen.metaworld`): same env, camera, image flip, 4-D current-frame proprioception,
 action hold and env-true `next.success`, ending at the first success or `max_steps`. Their episode
 kind is "rollout", so they merge with generated data and go through `label-returns` unchanged.
 The sim flags default to the generator's defaults; they must match the policy's training data.
@@ -41,12 +41,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_wcm.constants import ROLLOUT_KIND
-from lerobot_wcm.datagen import metaworld as mw
-from lerobot_wcm.datagen.common import Episode, write_dataset
-from lerobot_wcm.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
+from lerobot_wcm.constants import ROLLOUT_KIND, ROLLOUTS_META_FILE
+from lerobot_wcm.data.datagen import metaworld as mw
+from lerobot_wcm.data.datagen.common import Episode, write_dataset
+from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
 
-ROLLOUTS_META_FILE = "meta/wcm_rollouts.json"
 STATE_KEY = "observation.state"
 
 
@@ -120,7 +119,7 @@ def load_policy(name_or_path: str, device: str | None = None) -> tuple[Any, Any,
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    from lerobot_wcm.loading import resolve_pretrained_dir
+    from lerobot_wcm.critic.loading import resolve_pretrained_dir
 
     # Plugin policy types (ours: weighted_act, recap_pi05, ...) register on discovery, as in lerobot-eval.
     register_third_party_plugins()

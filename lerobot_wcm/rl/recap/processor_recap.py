@@ -28,10 +28,10 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_LANGUAGE
 
-from lerobot_wcm.advantages import POSITIVE_KEY
+from lerobot_wcm.constants import POSITIVE_KEY
 
 if TYPE_CHECKING:
-    from lerobot_wcm.recap.configuration_recap import RecapPI0Config, RecapPI05Config
+    from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
 
 POSITIVE, NEGATIVE = "Advantage: positive", "Advantage: negative"
 # The indicator follows the task: "reach the red target, Advantage: positive".
@@ -181,7 +181,7 @@ def _make_recap_processors(
         raise RuntimeError(
             f"{factory_module.__name__}.{factory_name} no longer builds one TokenizerProcessorStep after "
             f"an AddBatchDimensionProcessorStep (steps: {[k.__name__ for k in kinds]}); "
-            "lerobot_wcm/recap/processor_recap.py must be updated for this LeRobot version."
+            "lerobot_wcm/rl/recap/processor_recap.py must be updated for this LeRobot version."
         )
     # Right after batching, the task is a list and no formatter (π0.5's "Task: ..., State: ...",
     # π0's trailing newline) has run yet.

@@ -15,7 +15,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_wcm.dataset_io import DatasetSource
+from lerobot_wcm.data.dataset_io import DatasetSource
 
 logger = logging.getLogger(__name__)
 
@@ -48,10 +48,10 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_wcm.critic.loading import load_critic
     from lerobot_wcm.evaluation.metrics import critic_metrics, to_jsonable
     from lerobot_wcm.evaluation.plots import plot_kind_summary, plot_value_curves, write_value_video
     from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_frames, episode_values
-    from lerobot_wcm.loading import load_critic
 
     critic, pre = load_critic(cfg.critic, device=cfg.device)
     src = cfg.dataset

@@ -16,8 +16,9 @@ from typing import TYPE_CHECKING, Any
 from huggingface_hub import HfApi, ModelCard, ModelCardData
 
 if TYPE_CHECKING:
-    from lerobot_wcm.configuration_wcm import WCMConfig
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot.rewards.pretrained import PreTrainedRewardModel
+
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
 
 CARD_TEMPLATE = "wcm_critic.md"
 
@@ -82,7 +83,7 @@ def render_model_card(
     return card
 
 
-def push_critic(critic: WCMRewardModel, repo_id: str | None, train_cfg: Any = None, private: bool | None = None) -> str:
+def push_critic(critic: PreTrainedRewardModel, repo_id: str | None, train_cfg: Any = None, private: bool | None = None) -> str:
     """Upload a critic (weights, config, card, and the train config if given) in one commit."""
     if not repo_id:
         raise ValueError("No repo_id to push to: pass --reward_model.repo_id=<user/name>.")

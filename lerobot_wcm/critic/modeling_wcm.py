@@ -16,23 +16,22 @@ from the first frame that exists (padding at an episode start is masked out of t
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
+from lerobot.rewards.pretrained import PreTrainedRewardModel
 from torch import Tensor, nn
 
-from lerobot.rewards.pretrained import PreTrainedRewardModel
-from lerobot_wcm.configuration_wcm import WCMConfig
 from lerobot_wcm.constants import RETURN_KEY, RETURNS_META_FILE
-from lerobot_wcm.encoders import ObservationEncoder
-from lerobot_wcm.language import TextConditioner
-from lerobot_wcm.latents import apply_latent_cache, check_latent_cache
-from lerobot_wcm.returns import ReturnDefinition
-from lerobot_wcm.sigreg import SIGReg
+from lerobot_wcm.critic.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.encoders import ObservationEncoder
+from lerobot_wcm.critic.language import TextConditioner
+from lerobot_wcm.critic.sigreg import SIGReg
+from lerobot_wcm.data.latents import apply_latent_cache, check_latent_cache
+from lerobot_wcm.data.returns import read_return_definition
 
 logger = logging.getLogger(__name__)
 
@@ -383,7 +382,7 @@ class WCMRewardModel(PreTrainedRewardModel):
     def _save_pretrained(self, save_directory: Path) -> None:
         # Every saved critic (checkpoints included) carries its model card, so `push_to_hub`
         # (HubMixin: save_pretrained + upload_folder) uploads weights, config and card together.
-        from lerobot_wcm.hub import render_model_card
+        from lerobot_wcm.critic.hub import render_model_card
 
         super()._save_pretrained(save_directory)
         card = render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
@@ -394,12 +393,12 @@ class WCMRewardModel(PreTrainedRewardModel):
         # but PreTrainedRewardModel.push_model_to_hub takes only cfg (a TypeError at the end of
         # training). This override accepts both. The state dict is only needed under FSDP, which
         # a critic of this size never uses.
-        from lerobot_wcm.hub import push_critic
+        from lerobot_wcm.critic.hub import push_critic
 
         push_critic(self, repo_id=self.config.repo_id, train_cfg=cfg)
 
     def generate_model_card(self, *args: Any, **kwargs: Any):
-        from lerobot_wcm.hub import render_model_card
+        from lerobot_wcm.critic.hub import render_model_card
 
         return render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
 
@@ -416,8 +415,6 @@ def fill_config_from_dataset(config: WCMConfig, dataset_meta: Any) -> None:
     if not config.tasks and dataset_meta.tasks is not None:
         config.tasks = sorted(str(t) for t in dataset_meta.tasks.index)
     if config.return_definition is None:
-        path = Path(dataset_meta.root) / RETURNS_META_FILE
-        if path.is_file():
-            config.return_definition = ReturnDefinition.from_dict(json.loads(path.read_text())["definition"])
-        else:
+        config.return_definition = read_return_definition(dataset_meta.root)
+        if config.return_definition is None:
             logger.warning("Dataset at %s has no %s: it cannot be used for training.", dataset_meta.root, RETURNS_META_FILE)

@@ -16,7 +16,7 @@ from torch import Tensor
 if TYPE_CHECKING:
     from lerobot.processor import PolicyProcessorPipeline
 
-    from lerobot_wcm.modeling_wcm import WCMRewardModel
+    from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
 
 class StreamingCritic:

@@ -8,16 +8,8 @@ from dataclasses import dataclass
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
-from lerobot.processor import converters
 
-from lerobot_wcm.advantages import POSITIVE_KEY
-from lerobot_wcm.compat import keep_wcm_columns
-
-# Saved preprocessors name the RECAP steps by their registry names: register them with the configs.
-from lerobot_wcm.recap import processor_recap  # noqa: F401
-
-# The advantage column must survive LeRobot's batch -> transition conversion.
-keep_wcm_columns()
+from lerobot_wcm.constants import POSITIVE_KEY, TRAINING_COLUMNS
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
@@ -57,11 +49,11 @@ class RecapFields:
                 f"cfg_beta={self.cfg_beta} needs the unconditional policy, which indicator_dropout=0 never "
                 "trains: set indicator_dropout > 0 (e.g. 0.3) or cfg_beta=1."
             )
-        if self.advantage_key not in converters._COMPLEMENTARY_KEYS:
+        if self.advantage_key not in TRAINING_COLUMNS:
             raise ValueError(
                 f"advantage_key {self.advantage_key!r} would be dropped by LeRobot's preprocessor, which "
-                f"keeps only {converters._COMPLEMENTARY_KEYS} besides observation.*, action and next.*; use "
-                f"{POSITIVE_KEY!r}, the column `lerobot-wcm label-advantages` writes."
+                f"the plugin lets through only {TRAINING_COLUMNS} besides observation.*, action and next.*; "
+                f"use {POSITIVE_KEY!r}, the column `lerobot-wcm label-advantages` writes."
             )
         if self.base_model is not None and not self.base_model.strip():
             raise ValueError("base_model is empty: give a Hub repo id or a local folder, or leave it unset.")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import sys
 
 GENERATORS = {
-    "toy": ("lerobot_wcm.datagen.toy", "ToyGenConfig"),
-    "metaworld": ("lerobot_wcm.datagen.metaworld", "MetaWorldGenConfig"),
+    "toy": ("lerobot_wcm.data.datagen.toy", "ToyGenConfig"),
+    "metaworld": ("lerobot_wcm.data.datagen.metaworld", "MetaWorldGenConfig"),
 }
 
 

@@ -12,7 +12,7 @@ their sum, so one weighter serves π0, π0.5, SmolVLA and every future policy wi
 without a new policy type, checkpoint format or processor. The only glue is registering the type
 (LeRobot's factory knows only `rabc` and `uniform`): `lerobot_wcm.compat.register_awr_weighting`.
 Policies whose `forward` has no `reduction` argument (ACT, Diffusion) get a clear error;
-`lerobot_wcm.weighted` adds the per-sample loss to ACT (`--policy.type=weighted_act`).
+`lerobot_wcm.rl.weighted` adds the per-sample loss to ACT (`--policy.type=weighted_act`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from lerobot.utils.sample_weighting import SampleWeighter, SampleWeightingConfig
 
-from lerobot_wcm.advantages import ADVANTAGE_KEY
+from lerobot_wcm.constants import ADVANTAGE_KEY
 
 AWR_DEFAULTS = {"beta": 1.0, "w_max": 20.0}
 

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from lerobot_wcm.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.configuration_wcm import WCMConfig
 
 
 class CNNEncoder(nn.Module):

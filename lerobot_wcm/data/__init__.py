@@ -1,0 +1,1 @@
+"""Dataset tools: returns, advantages, latent caches, atomic copies, and the data generators."""

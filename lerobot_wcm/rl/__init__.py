@@ -1,0 +1,1 @@
+"""Policy improvement with a critic: AWR, RECAP, the per-sample-loss ACT, rollouts and recipes."""
