@@ -1,9 +1,8 @@
 """lerobot-wcm: the World Critic Model and the RL recipes built on it, as a LeRobot plugin.
 
-LeRobot imports the `lerobot_policy_wcm` shim, which imports `lerobot_wcm.critic.configuration_wcm`:
-that registers the reward-model type `wcm` and applies the LeRobot 0.6.1 workarounds of
-`lerobot_wcm.compat`. This top-level module stays import-free so that the `lerobot-wcm` CLI starts
-fast; `WCMConfig` and `WCMRewardModel` load on first access.
+LeRobot imports the `lerobot_policy_wcm` shim, which registers the plugin's types and applies the
+LeRobot 0.6.1 workarounds of `lerobot_wcm.compat`. This top-level module stays import-free so that
+the `lerobot-wcm` CLI starts fast; `WCMConfig` and `WCMRewardModel` load on first access.
 """
 
 __version__ = "0.1.0"

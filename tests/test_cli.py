@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def test_help_lists_commands_without_importing_torch():
     code = "import sys; from lerobot_wcm.cli import main; main(['--help']); print('torch' in sys.modules)"
@@ -39,3 +41,12 @@ def test_make_dataset_toy_is_deterministic(tmp_path):
     stall = [r for k, r in first.values() if EPISODE_KINDS[k] == "stall"]
     success = [r for k, r in first.values() if EPISODE_KINDS[k] == "success"]
     assert stall and sorted(stall) == sorted(success)  # every stall shares its success's reset
+
+
+@pytest.mark.parametrize("flag", ["--episodes_per_kind=0", "--max_steps=0", "--image_size=1", "--fps=0"])
+def test_make_dataset_toy_refuses_sizes_that_give_no_data(tmp_path, flag):
+    from lerobot_wcm.cli import main
+
+    with pytest.raises(ValueError, match="toy generator needs"):
+        main(["make-dataset", "toy", f"--output_dir={tmp_path / 'out'}", flag])
+    assert not (tmp_path / "out").exists()

@@ -31,7 +31,8 @@ class WCMConfig(RewardModelConfig):
     n_obs_steps: int = 3
     # L: consecutive target frames per training sample. Each frame of a chunk is decoded and
     # encoded once and serves as the last frame of its own K-window, instead of K+1 frames
-    # decoded per window; 1 is the plain per-window sample.
+    # decoded per window; 1 is the plain per-window sample. The chunk's last target also has its
+    # successor in the sample, so a sample holds L world-prediction targets and L+1 value targets.
     chunk_size: int = 8
 
     # --- Observation encoder (each frame on its own -> z in R^dim_model) ---

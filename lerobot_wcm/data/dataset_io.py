@@ -7,12 +7,16 @@ half-written output and the input is never touched.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+
+logger = logging.getLogger(__name__)
+STAGING_INFIX = ".tmp-"
 
 
 @dataclass
@@ -53,7 +57,12 @@ def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Pat
     """
     output_dir = check_output_dir(output_dir, inputs)
     output_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=output_dir.parent))
+    prefix = f".{output_dir.name}{STAGING_INFIX}"
+    # A killed process (SIGKILL, power loss) cannot clean up; say so rather than delete what
+    # may be another live writer's staging folder.
+    for stale in sorted(output_dir.parent.glob(prefix + "*")):
+        logger.warning("%s is the staging folder of an interrupted write of %s; delete it if no tool is running.", stale, output_dir)
+    staging = Path(tempfile.mkdtemp(prefix=prefix, dir=output_dir.parent))
     # LeRobot's writers want to create the dataset root themselves.
     work = staging / output_dir.name
     try:

@@ -81,9 +81,22 @@ def cache_latents(cfg: CacheLatentsConfig) -> Path:
         )
     if meta.total_frames == 0:
         raise ValueError(f"Dataset at {meta.root} has no frames; there is nothing to encode.")
+    not_rgb = {c: _chw(meta.features[c]) for c in cameras if _chw(meta.features[c])[0] != 3}
+    if not_rgb:
+        raise ValueError(
+            f"Cameras {not_rgb} ([C, H, W]) are not RGB; a pretrained vision tower reads 3 channels. "
+            "Leave them out with --image_features."
+        )
 
     device = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    tower = HFVisionTower(cfg.vision_pretrained_name, freeze=True).to(device).eval()
+    try:
+        tower = HFVisionTower(cfg.vision_pretrained_name, freeze=True).to(device).eval()
+    except OSError as e:
+        raise OSError(
+            f"Cannot load the vision tower {cfg.vision_pretrained_name!r}: it is neither a local folder "
+            "with a Hugging Face checkpoint nor reachable on the Hub (offline, gated or misspelt). "
+            f"Fix --vision_pretrained_name. ({e})"
+        ) from e
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=meta.root, revision=cfg.dataset.revision)
     index = np.asarray(dataset.hf_dataset.with_format("numpy")["index"]).reshape(-1)
     if not np.array_equal(index, np.arange(len(index))):

@@ -100,6 +100,12 @@ def generate(cfg: ToyGenConfig) -> Path:
     unknown = [t for t in cfg.tasks if t not in TASKS]
     if unknown:
         raise ValueError(f"Unknown toy tasks {unknown}; choose from {list(TASKS)}.")
+    # Smaller values give an empty dataset, or a division by zero in _render.
+    if not cfg.tasks or cfg.episodes_per_kind < 1 or cfg.max_steps < 2 or cfg.image_size < 8 or cfg.fps < 1:
+        raise ValueError(
+            "The toy generator needs at least one task, --episodes_per_kind >= 1, --max_steps >= 2, "
+            f"--image_size >= 8 and --fps >= 1; got {cfg}"
+        )
     features = episode_features({CAMERA: (cfg.image_size, cfg.image_size)}, state_dim=2, action_dim=2)
     total = 4 * cfg.episodes_per_kind * len(cfg.tasks)
     meta = {"generator": "toy", "config": {k: str(v) for k, v in vars(cfg).items()}}
