@@ -47,6 +47,20 @@ def _critic(tower: Path, meta, **kw):
     return WCMRewardModel(cfg, dataset_meta=meta)
 
 
+def _batch(root: Path, meta, critic, pre=None) -> dict:
+    """Preprocessed training windows of frames 0, 5, 40 and the third-to-last (episode starts and ends)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
+
+    ds = LeRobotDataset("local/x", root=root, delta_timestamps=resolve_delta_timestamps(critic.config, meta))
+    if pre is None:
+        pre, _ = make_wcm_pre_post_processors(critic.config, dataset_stats=meta.stats)
+    items = [ds[i] for i in (0, 5, 40, len(ds) - 3)]
+    return pre(torch.utils.data.default_collate(items))
+
+
 def test_cache_holds_the_towers_features_and_no_images(cache, labelled_dataset, tiny_vit):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -77,11 +91,6 @@ def test_cache_holds_the_towers_features_and_no_images(cache, labelled_dataset, 
 
 def test_critic_on_latents_equals_critic_on_images(cache, labelled_dataset, tiny_vit):
     """Same weights, same frames: the cached path gives the values and losses of the image path."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
-
     cached = _critic(tiny_vit, _meta(cache))
     assert cached.config.latent_features == {"observation.images.top": "observation.latents.top"}
     assert cached.config.camera_keys == ["observation.images.top"]  # inference still reads images
@@ -89,13 +98,7 @@ def test_critic_on_latents_equals_critic_on_images(cache, labelled_dataset, tiny
     reference = _critic(tiny_vit, image_meta)
     reference.load_state_dict(cached.state_dict())
 
-    def batch(root: Path, meta, critic):
-        ds = LeRobotDataset("local/x", root=root, delta_timestamps=resolve_delta_timestamps(critic.config, meta))
-        pre, _ = make_wcm_pre_post_processors(critic.config, dataset_stats=meta.stats)
-        items = [ds[i] for i in (0, 5, 40, len(ds) - 3)]  # episode starts and ends included
-        return pre(torch.utils.data.default_collate(items))
-
-    b_cached, b_images = batch(cache, _meta(cache), cached), batch(labelled_dataset, image_meta, reference)
+    b_cached, b_images = _batch(cache, _meta(cache), cached), _batch(labelled_dataset, image_meta, reference)
     assert "observation.images.top" not in b_cached
     cached.eval(), reference.eval()
     loss_c, logs_c = cached.forward(b_cached)
@@ -139,8 +142,17 @@ def test_bad_cache_requests(cache, labelled_dataset, tiny_vit, tmp_path):
         cache_latents(CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), str(tiny_vit), cache))
 
 
-def test_lerobot_train_on_the_cache(cache, tiny_vit, tmp_path):
+def test_cached_latents_of_another_size_name_the_column(cache, tiny_vit):
+    critic = _critic(tiny_vit, _meta(cache)).eval()
+    batch = {"observation.latents.top": torch.rand(2, 3, 16), "observation.state": torch.zeros(2, 3, 2), "task": "reach the red target"}
+    with pytest.raises(ValueError, match=r"observation\.latents\.top: .*\[32\], got \[2, 3, 16\].*cache-latents"):
+        critic.compute_reward(batch)
+
+
+def test_lerobot_train_on_the_cache(cache, labelled_dataset, tiny_vit, tmp_path):
     from conftest import lerobot_train
+
+    from lerobot_wcm.data.latents import read_latent_meta
 
     out = tmp_path / "train"
     flags = ["--reward_model.vision_encoder=hf", f"--reward_model.vision_pretrained_name={tiny_vit}",
@@ -149,7 +161,14 @@ def test_lerobot_train_on_the_cache(cache, tiny_vit, tmp_path):
     lerobot_train("local/toy_latents", cache, out, 4, *flags)
     from lerobot_wcm.critic.loading import load_critic
 
-    critic, _ = load_critic(out / "checkpoints" / "last" / "pretrained_model")
+    critic, pre = load_critic(out / "checkpoints" / "last" / "pretrained_model")
     assert critic.config.latent_features == {"observation.images.top": "observation.latents.top"}
-    assert np.isfinite(critic.compute_reward({"observation.images.top": torch.rand(2, 3, 3, 32, 32),
-                                               "observation.state": torch.zeros(2, 3, 2), "task": "reach the red target"}).numpy()).all()
+    # The checkpoint carries the very tower that made the cache, so at inference the trained critic
+    # reads camera frames and gives the values it gives on their cached latents.
+    assert critic.model.obs_encoder.encoder.backbone.fingerprint() == read_latent_meta(cache)["fingerprint"]
+    b_cached = _batch(cache, _meta(cache), critic, pre)
+    b_images = _batch(labelled_dataset, _meta(labelled_dataset), critic, pre)
+    assert "observation.images.top" not in b_cached and "observation.latents.top" not in b_images
+    v_cached, v_images = critic.compute_reward(b_cached), critic.compute_reward(b_images)
+    assert np.isfinite(v_images.numpy()).all() and not torch.allclose(v_images, v_images[0])  # not a constant critic
+    torch.testing.assert_close(v_images, v_cached, rtol=1e-4, atol=1e-5)

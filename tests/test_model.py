@@ -246,3 +246,139 @@ def test_bad_configs_raise():
         WCMConfig(n_obs_steps=0, device="cpu")
     with pytest.raises(ValueError, match="image_features"):
         make_critic(image_features=["observation.images.side"])
+
+
+# ---- SIGReg against an independent Epps–Pulley integral -----------------------------------------
+def _epps_pulley(x: torch.Tensor, directions: torch.Tensor, n_points: int, t_max: float = 3.0) -> float:
+    """N ∫_{-t_max}^{t_max} |φ̂(t) − e^{−t²/2}|² e^{−t²/2} dt, trapezoid on n_points knots, mean over directions.
+
+    Written from the definition (the full line integral, float64, one direction at a time), not
+    from SIGReg's half-line weights.
+    """
+    t = torch.linspace(-t_max, t_max, n_points, dtype=torch.float64)
+    cf = torch.exp(-t.square() / 2)
+    proj = x.double() @ directions.double()  # [N, M]
+    per_direction = []
+    for m in range(proj.shape[1]):
+        arg = proj[:, m, None] * t  # [N, knots]
+        ecf_re, ecf_im = arg.cos().mean(0), arg.sin().mean(0)
+        per_direction.append(torch.trapezoid(((ecf_re - cf).square() + ecf_im.square()) * cf, t))
+    return len(x) * torch.stack(per_direction).mean().item()
+
+
+def _sigreg_directions(dim: int, num_directions: int, seed: int) -> torch.Tensor:
+    # SIGReg takes no directions argument: draw them as it does, from a generator seeded alike.
+    d = torch.randn(dim, num_directions, generator=torch.Generator().manual_seed(seed))
+    return d / d.norm(dim=0, keepdim=True)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "shrunk", "collapsed", "shifted"])
+def test_sigreg_equals_an_independent_epps_pulley_integral(kind):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(256, 32, generator=g)
+    x = {"gaussian": x, "shrunk": 0.1 * x, "collapsed": x[:1].expand(256, 32) + 0.01 * x, "shifted": x + 1.0}[kind]
+    sigreg = SIGReg(num_directions=64)  # 17 knots on [0, 3]
+    got = sigreg(x, generator=torch.Generator().manual_seed(7)).item()
+    directions = _sigreg_directions(32, 64, seed=7)
+    # Same knots (17 on [0, 3] are 33 on [-3, 3]): only float32 vs float64 differs (measured about 1e-7).
+    assert got == pytest.approx(_epps_pulley(x, directions, 33), rel=1e-5)
+    # The true integral (6001 knots): 17 knots' quadrature error, measured 2e-6 .. 4.5e-4 relative
+    # over these inputs (largest for shrunk), hence 1e-3.
+    assert got == pytest.approx(_epps_pulley(x, directions, 6001), rel=1e-3)
+
+
+def test_sigreg_with_a_mask_equals_the_integral_over_the_samples_that_exist():
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(2, 96, 16, generator=g)  # [T, N, D]
+    mask = torch.ones(2, 96, dtype=torch.bool)
+    mask[0, 60:] = False
+    mask[1, ::3] = False
+    x[~mask] = 40.0  # padding garbage that must not count
+    got = SIGReg(num_directions=32)(x, mask, torch.Generator().manual_seed(2)).item()
+    directions = _sigreg_directions(16, 32, seed=2)
+    expected = sum(_epps_pulley(x[t][mask[t]], directions, 6001) for t in range(2)) / 2
+    assert got == pytest.approx(expected, rel=1e-3)
+
+
+# ---- B5: every input is checked against input_features ---------------------------------------
+CAM = CAMS[0]
+
+
+def _to_uint8(images: torch.Tensor) -> torch.Tensor:
+    return (images * 255).round().to(torch.uint8)
+
+
+@pytest.mark.parametrize(
+    ("key", "bad", "match"),
+    [
+        # 64-px frames into a 32-px critic gave values silently (global average pooling).
+        (CAM, lambda x: torch.rand(*x.shape[:2], 3, 64, 64), r"observation\.images\.front: .*\[3, 32, 32\], got \[4, 11, 3, 64, 64\].*Resize the frames to 32x32"),
+        (CAM, lambda x: x[:, :, :1], r"observation\.images\.front: .*\[3, 32, 32\], got \[4, 11, 1, 32, 32\].*3-channel"),
+        (CAM, lambda x: x.permute(0, 1, 3, 4, 2), r"observation\.images\.front: .*channel-last.*permute"),
+        (CAM, lambda x: x * 255, r"observation\.images\.front: float images must be in \[0, 1\]"),
+        (CAM, lambda x: _to_uint8(x).long(), r"observation\.images\.front: images must be uint8"),
+        ("observation.state", lambda x: torch.randn(*x.shape[:2], 6), r"observation\.state: .*\[4\], got \[4, 11, 6\]"),
+    ],
+    ids=["64px", "1-channel", "channel-last", "float-0-255", "int64", "state-6"],
+)
+def test_compute_reward_refuses_observations_unlike_the_training_data(key, bad, match):
+    critic = make_critic()
+    batch = make_batch(critic)
+    with pytest.raises(ValueError, match=match):
+        critic.compute_reward(dict(batch, **{key: bad(batch[key])}))
+
+
+def test_uint8_frames_give_the_values_of_the_same_frames_in_0_1():
+    critic = make_critic(CAMS)
+    batch = make_batch(critic)
+    as_uint8 = {c: _to_uint8(batch[c]) for c in CAMS}
+    as_float = {c: v.float() / 255 for c, v in as_uint8.items()}
+    v_uint8 = critic.compute_reward(dict(batch, **as_uint8))
+    torch.testing.assert_close(v_uint8, critic.compute_reward(dict(batch, **as_float)), rtol=0, atol=0)
+    assert torch.allclose(v_uint8, critic.compute_reward(batch), atol=1e-2)  # and close to the unrounded frames
+
+
+def test_image_size_resizes_height_and_width():
+    # A camera as wide as image_size but taller: the width-only check left it at 48x32.
+    critic = make_critic(image_size=32, input_features={
+        CAM: PolicyFeature(FeatureType.VISUAL, (3, 48, 32)), "action": PolicyFeature(FeatureType.ACTION, (2,))})
+    seen = []
+    critic.model.obs_encoder.encoder.register_forward_pre_hook(lambda _m, args: seen.append(tuple(args[0].shape[-2:])))
+    critic.compute_reward({CAM: torch.rand(2, 3, 3, 48, 32), "task": TASKS[0]})
+    assert seen == [(32, 32)]
+    # The input itself must still be the dataset's 48x32: image_size does not widen what it accepts.
+    with pytest.raises(ValueError, match=r"observation\.images\.front: .*\[3, 48, 32\]"):
+        critic.compute_reward({CAM: torch.rand(2, 3, 3, 32, 32), "task": TASKS[0]})
+
+
+def _meta_features(camera_shape=(32, 32, 3), camera_dtype="video", state_shape=(4,)) -> dict:
+    """LeRobot `meta.features` of a returns-labelled dataset: images [H, W, C], state [n]."""
+    from lerobot_wcm.constants import EPISODE_SUCCESS_KEY, RETURN_KEY
+
+    def vector(n: int) -> dict:
+        return {"dtype": "float32", "shape": [n], "names": None}
+
+    return {
+        CAM: {"dtype": camera_dtype, "shape": list(camera_shape), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": list(state_shape), "names": None},
+        "action": vector(2), RETURN_KEY: vector(1), EPISODE_SUCCESS_KEY: {"dtype": "bool", "shape": [1], "names": None},
+    }
+
+
+@pytest.mark.parametrize(
+    ("features", "match"),
+    [
+        ({"camera_shape": (64, 64, 3)}, r"observation\.images\.front: .*\[3, 32, 32\], got \[3, 64, 64\]"),
+        ({"camera_shape": (32, 32, 1)}, r"observation\.images\.front: .*\[3, 32, 32\], got \[1, 32, 32\]"),
+        ({"camera_dtype": "float32"}, r"observation\.images\.front: the critic reads it as a camera"),
+        ({"state_shape": (6,)}, r"observation\.state: .*\[4\], got \[6\]"),
+    ],
+    ids=["64px", "1-channel", "camera-not-image", "state-6"],
+)
+def test_check_dataset_fits_critic_compares_shapes(features, match):
+    from lerobot_wcm.evaluation.values import check_dataset_fits_critic
+
+    critic = make_critic()
+    check_dataset_fits_critic(critic, _meta_features())  # the dataset it was made from fits
+    with pytest.raises(ValueError, match=match):
+        check_dataset_fits_critic(critic, _meta_features(**features))

@@ -63,3 +63,43 @@ def test_missing_camera_is_a_clear_error():
     stream = StreamingCritic(make_critic(), num_envs=1)
     with pytest.raises(KeyError, match="the critic reads"):
         stream.step({STATE: torch.zeros(1, 4)}, "reach the red target")
+
+
+def _frame(seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    return {CAM: torch.rand(2, 3, 32, 32, generator=g), STATE: torch.randn(2, 4, generator=g)}
+
+
+@pytest.mark.parametrize(
+    ("key", "bad", "match"),
+    [
+        (CAM, lambda x: torch.rand(2, 3, 64, 64), r"observation\.images\.front: .*\[3, 32, 32\], got \[2, 3, 64, 64\]"),
+        (CAM, lambda x: x[:, :1], r"observation\.images\.front: .*\[3, 32, 32\], got \[2, 1, 32, 32\].*3-channel"),
+        (CAM, lambda x: x * 255, r"observation\.images\.front: float images must be in \[0, 1\]"),
+        (CAM, lambda x: x[:, None], r"observation\.images\.front has shape \(2, 1, 3, 32, 32\); step takes one frame per env"),
+        (STATE, lambda x: torch.randn(2, 6), r"observation\.state: .*\[4\], got \[2, 6\]"),
+    ],
+    ids=["64px", "1-channel", "float-0-255", "time-axis", "state-6"],
+)
+def test_step_refuses_observations_unlike_the_training_data_and_keeps_its_history(key, bad, match):
+    critic = make_critic()
+    stream, reference = StreamingCritic(critic, num_envs=2), StreamingCritic(critic, num_envs=2)
+    for s in range(2):
+        stream.step(_frame(s), "reach the red target")
+        reference.step(_frame(s), "reach the red target")
+    obs = _frame(2)
+    with pytest.raises(ValueError, match=match):
+        stream.step(dict(obs, **{key: bad(obs[key])}), "reach the red target", first=torch.tensor([True, True]))
+    # The refused step neither reset nor advanced the history.
+    assert torch.equal(stream.step(obs, "reach the red target"), reference.step(obs, "reach the red target"))
+
+
+def test_step_on_uint8_frames_equals_step_on_the_same_frames_in_0_1():
+    critic = make_critic()
+    on_uint8, on_float = StreamingCritic(critic, num_envs=2), StreamingCritic(critic, num_envs=2)
+    for s in range(4):
+        obs = _frame(s)
+        u8 = (obs[CAM] * 255).round().to(torch.uint8)
+        v_uint8 = on_uint8.step(dict(obs, **{CAM: u8}), "reach the red target")
+        v_float = on_float.step(dict(obs, **{CAM: u8.float() / 255}), "reach the red target")
+        assert torch.equal(v_uint8, v_float), s

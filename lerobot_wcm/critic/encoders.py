@@ -204,7 +204,8 @@ class ObservationEncoder(nn.Module):
             else:
                 images = torch.stack([batch[k] for k in keys], dim=2)  # [B, T, n_cam, C, H, W]
                 flat = images.flatten(0, 2)
-                if self.image_size is not None and flat.shape[-1] != self.image_size:
+                # Both sides: a non-square input of the right width must be resized too.
+                if self.image_size is not None and tuple(flat.shape[-2:]) != (self.image_size, self.image_size):
                     flat = F.interpolate(flat, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
                 tokens = self.encoder(flat)
             tokens = tokens.view(b * t, len(keys), -1) + self.camera_embedding

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from lerobot_wcm.critic.inputs import check_frames
+
 if TYPE_CHECKING:
     from lerobot.processor import PolicyProcessorPipeline
 
@@ -29,7 +31,8 @@ class StreamingCritic:
             values = stream.step(obs, tasks, first=first)   # [N]
 
     `first[i]` marks the first frame of a new episode in env i (as after an auto-reset): its
-    history is cleared before the frame is added.
+    history is cleared before the frame is added. Frames are checked against the critic's
+    `input_features` as in `compute_reward`; images may be uint8 (0..255) or float in [0, 1].
     """
 
     def __init__(
@@ -64,6 +67,15 @@ class StreamingCritic:
         else:
             self.valid[torch.as_tensor(env_ids, device=self.valid.device, dtype=torch.long)] = False
 
+    def _frame(self, key: str, x: Tensor) -> Tensor:
+        """One frame per env [N, ...], checked and converted as every critic input is (uint8 -> [0, 1])."""
+        # step encodes with model.encode directly, so it must run the checks `_prepare` runs.
+        x = check_frames(self.critic.config, key, x)
+        ndim = len(self.critic.config.input_features[key].shape)
+        if x.dim() != ndim + 1:
+            raise ValueError(f"{key} has shape {tuple(x.shape)}; step takes one frame per env, [N, <{ndim} feature dims>].")
+        return x
+
     @torch.inference_mode()
     def step(self, obs: dict[str, Any], tasks: list[str] | str, first: Tensor | None = None) -> Tensor:
         """Add one frame per env and return the envs' values [N]."""
@@ -74,11 +86,12 @@ class StreamingCritic:
         missing = [k for k in self.keys if k not in obs]
         if missing:
             raise KeyError(f"Observation has no {missing}; the critic reads {self.keys}.")
-        if first is not None:
-            self.reset(torch.as_tensor(first, device=self.valid.device).nonzero().flatten())
-        frame = {k: obs[k].unsqueeze(1) for k in self.keys}  # [N, 1, ...]
+        # Check every frame before touching the history, so a refused step leaves it as it was.
+        frame = {k: self._frame(k, obs[k]).unsqueeze(1) for k in self.keys}  # [N, 1, ...]
         if next(iter(frame.values())).shape[0] != self.num_envs:
             raise ValueError(f"Expected {self.num_envs} envs, got {next(iter(frame.values())).shape[0]}.")
+        if first is not None:
+            self.reset(torch.as_tensor(first, device=self.valid.device).nonzero().flatten())
         _, x = self._encode(frame, tasks)
         self.latents = torch.roll(self.latents, shifts=-1, dims=1)
         self.valid = torch.roll(self.valid, shifts=-1, dims=1)

@@ -9,6 +9,7 @@ import torch
 from tqdm import tqdm
 
 from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, EPISODE_SUCCESS_KEY, RETURN_KEY
+from lerobot_wcm.critic.inputs import check_dataset_features
 from lerobot_wcm.evaluation.metrics import EpisodeValues
 
 if TYPE_CHECKING:
@@ -19,13 +20,15 @@ if TYPE_CHECKING:
 
 
 def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:
-    """Refuse a dataset that lacks what the critic reads or what evaluation needs."""
+    """Refuse a dataset that lacks what the critic reads, holds it in other shapes, or lacks what
+    evaluation needs. `features` is LeRobot's `meta.features` (images [H, W, C], state [n])."""
     missing = [k for k in critic.config.observation_keys if k not in features]
     if missing:
         raise ValueError(
             f"The critic reads {missing}, which the dataset does not have (it has {sorted(features)}). "
             "Evaluate on a dataset recorded with the same cameras/state, or rename its features."
         )
+    check_dataset_features(critic.config, features)
     if RETURN_KEY not in features or EPISODE_SUCCESS_KEY not in features:
         raise ValueError("The dataset has no returns: label it first with `lerobot-wcm label-returns`.")
 
@@ -81,10 +84,8 @@ def episode_values(
         values = []
         for s in range(0, n, batch_size):  # windows s..e-1 need padded frames s..e+k-2
             e = min(s + batch_size, n)
+            # uint8 images are converted (and every frame checked) inside the critic: check_frames.
             batch = {key: x[None, s : e + k - 1] for key, x in frames.items()}
-            for cam in critic.config.camera_keys:
-                if batch[cam].dtype == torch.uint8:
-                    batch[cam] = batch[cam].float() / 255.0
             batch |= {f"{key}_is_pad": pad[None, s : e + k - 1] for key in keys}
             batch["task"] = [tasks[int(cols["task_index"][0])]]
             values.append(critic._run(preprocessor(batch), with_losses=False).value[0].float().cpu())
