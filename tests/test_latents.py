@@ -140,6 +140,11 @@ def test_bad_cache_requests(cache, labelled_dataset, tiny_vit, tmp_path):
         run(labelled_dataset, image_features=["observation.images.wrist"])
     with pytest.raises(FileExistsError):
         cache_latents(CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), str(tiny_vit), cache))
+    missing = tmp_path / "no_such_tower"
+    cfg = CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), str(missing), tmp_path / "out_missing")
+    with pytest.raises(OSError, match="Cannot load the vision tower.*no_such_tower.*Fix --vision_pretrained_name"):
+        cache_latents(cfg)
+    assert not (tmp_path / "out_missing").exists()
 
 
 def test_cached_latents_of_another_size_name_the_column(cache, tiny_vit):
