@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -92,10 +93,24 @@ def _train_act(advantages, out, *flags):
     )
 
 
+def _logged(log: str, name: str) -> list[float]:
+    """Every value of a metric in lerobot-train's log lines ("... name:1.234 ...")."""
+    return [float(v) for v in re.findall(rf"\b{name}:(\S+)", log)]
+
+
 def test_awr_trains_weighted_act_through_lerobot_train(advantages, tmp_path):
     log = _train_act(advantages, tmp_path / "awr", "--sample_weighting.type=awr",
                      "--sample_weighting.extra_params={beta: 0.5, w_max: 5.0}")
-    assert "Creating sample weighter: awr" in log and "sample_weight_clipped_fraction" in log
+    assert "Creating sample weighter: awr" in log
+    # The weights reached the loss and are not uniform: lerobot-train logs the weighter's batch
+    # statistics (sample_weight_*) only on the weighted-loss path, and uniform weights would give
+    # mean = max = 1. Each log line averages one step here (log_freq=1).
+    means, maxes = _logged(log, "sample_weight_mean_weight"), _logged(log, "sample_weight_max_weight")
+    clipped = _logged(log, "sample_weight_clipped_fraction")
+    assert len(means) == len(maxes) == len(clipped) == 4
+    assert all(0 < m <= w <= 5.0 for m, w in zip(means, maxes, strict=True))  # w = min(exp(Â/β), w_max)
+    assert any(m != 1.0 for m in means) and any(w > m for m, w in zip(means, maxes, strict=True))
+    assert all(0 <= c <= 1 for c in clipped)
     saved = tmp_path / "awr" / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((saved / "config.json").read_text())["type"] == "weighted_act"
     train_cfg = json.loads((saved / "train_config.json").read_text())["sample_weighting"]

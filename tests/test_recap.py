@@ -19,13 +19,22 @@ from safetensors.torch import load_file, save_file
 from tiny_models import TINY_PI_FLAGS, patch_tiny_pi, save_tiny_bpe_tokenizer
 
 from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
-from lerobot_wcm.rl.recap.modeling_recap import RecapPI0Policy, RecapPI05Policy, guided_denoising
+from lerobot_wcm.rl.recap.modeling_recap import (
+    RecapPI0Policy,
+    RecapPI05Policy,
+    RecapPolicyMixin,
+    guided_denoising,
+)
 from lerobot_wcm.rl.recap.processor_recap import (
+    TRAINING_ATTENTION_MASK,
+    TRAINING_INDICATOR_KEY,
+    TRAINING_TOKENS,
     UNCONDITIONAL_ATTENTION_MASK,
     UNCONDITIONAL_TOKENS,
     AdvantageIndicatorStep,
     make_recap_pi0_pre_post_processors,
     make_recap_pi05_pre_post_processors,
+    training_prompt,
     without_positive_indicator,
 )
 
@@ -48,6 +57,13 @@ def transition(tasks: list[str], positive: list[bool] | None, training: bool = T
 
 
 def prompts(step: AdvantageIndicatorStep, tr: dict) -> list[str]:
+    """The training prompts the step's output leads to (no formatter runs in between here)."""
+    data = step(tr)[TransitionKey.COMPLEMENTARY_DATA]
+    return [training_prompt(p, i) for p, i in zip(data["task"], data[TRAINING_INDICATOR_KEY], strict=True)]
+
+
+def sampled_prompts(step: AdvantageIndicatorStep, tr: dict) -> list[str]:
+    """The prompts sampling conditions on."""
     return step(tr)[TransitionKey.COMPLEMENTARY_DATA]["task"]
 
 
@@ -63,9 +79,24 @@ def test_indicator_text_in_training_and_inference():
     # A dropped-out task is stripped like a conditioned one (the unconditional prompt relies on it).
     always_dropped = AdvantageIndicatorStep(indicator_dropout=1.0)
     assert prompts(always_dropped, transition([" open drawer \n"], [True])) == ["open drawer"]
-    # Inference (no action target, no advantage column): always conditioned on positive.
+    # Sampling is always conditioned on positive, whatever the labels, the dropout or the action.
+    assert sampled_prompts(always_dropped, transition([TASK, TASK], [True, False])) == [
+        "reach the red target, Advantage: positive"
+    ] * 2
     inference = transition([TASK], None, training=False)
-    assert prompts(step, inference) == ["reach the red target, Advantage: positive"]
+    assert sampled_prompts(step, inference) == ["reach the red target, Advantage: positive"]
+    assert TRAINING_INDICATOR_KEY not in step(inference)[TransitionKey.COMPLEMENTARY_DATA]
+
+
+def test_dataset_batch_without_advantages_is_an_inference_input():
+    """Offline evaluation: a dataset batch carries `action` but no advantage column. It gets the
+    positive prompt and no training prompt, where it used to get a KeyError (or, with the column,
+    dropped-out and dataset-labelled prompts)."""
+    step = AdvantageIndicatorStep(indicator_dropout=1.0, seed=0)
+    out = step(transition([TASK, "open drawer"], None, training=True))
+    data = out[TransitionKey.COMPLEMENTARY_DATA]
+    assert data["task"] == [f"{TASK}, Advantage: positive", "open drawer, Advantage: positive"]
+    assert TRAINING_INDICATOR_KEY not in data
 
 
 def test_indicator_dropout_follows_the_seeded_draws():
@@ -86,13 +117,12 @@ def test_indicator_dropout_follows_the_seeded_draws():
 
 
 def test_indicator_errors_name_the_fix():
-    with pytest.raises(KeyError, match="label-advantages"):
-        AdvantageIndicatorStep()(transition([TASK], None, training=True))
     with pytest.raises(ValueError, match="1 tasks but 2"):
         AdvantageIndicatorStep()(transition([TASK], [True, False]))
     with pytest.raises(ValueError, match="recap_advantage_indicator step must run before"):
         without_positive_indicator("Task: reach the red target;\nAction: ")
     assert without_positive_indicator("Task: a, Advantage: positive, State: 1;\n") == "Task: a, State: 1;\n"
+    assert training_prompt("Task: a, Advantage: positive, State: 1;\n", False) == "Task: a, Advantage: negative, State: 1;\n"
 
 
 @pytest.mark.parametrize(
@@ -202,11 +232,77 @@ def test_unconditional_prompt_matches_dropped_training_samples(tiny_pi, tokenize
     positive = pre(dict(training))
     indicator.indicator_dropout = 1.0  # every sample dropped
     dropped = pre(dict(training))
-    assert torch.equal(inference[OBS_LANGUAGE_TOKENS], positive[OBS_LANGUAGE_TOKENS])
-    assert torch.equal(inference[UNCONDITIONAL_TOKENS], dropped[OBS_LANGUAGE_TOKENS])
-    assert torch.equal(inference[UNCONDITIONAL_ATTENTION_MASK], dropped[OBS_LANGUAGE_ATTENTION_MASK])
+    assert torch.equal(inference[OBS_LANGUAGE_TOKENS], positive[TRAINING_TOKENS])
+    assert torch.equal(inference[UNCONDITIONAL_TOKENS], dropped[TRAINING_TOKENS])
+    assert torch.equal(inference[UNCONDITIONAL_ATTENTION_MASK], dropped[TRAINING_ATTENTION_MASK])
     assert not torch.equal(inference[OBS_LANGUAGE_TOKENS], inference[UNCONDITIONAL_TOKENS])
-    assert UNCONDITIONAL_TOKENS not in positive  # training batches carry no extra tokens
+    assert TRAINING_TOKENS not in inference  # no labels, no training prompt
+    # Sampling conditions on positive whatever the batch's labels and dropout.
+    for batch in (positive, dropped):
+        assert torch.equal(batch[OBS_LANGUAGE_TOKENS], inference[OBS_LANGUAGE_TOKENS])
+        assert torch.equal(batch[UNCONDITIONAL_TOKENS], inference[UNCONDITIONAL_TOKENS])
+
+
+def decoded(tokenizer: Path, tokens: torch.Tensor, mask: torch.Tensor) -> list[str]:
+    from transformers import PreTrainedTokenizerFast
+
+    tok = PreTrainedTokenizerFast.from_pretrained(tokenizer)
+    return [tok.decode(row[m]) for row, m in zip(tokens, mask, strict=True)]
+
+
+@pytest.mark.parametrize("policy_type", list(VARIANTS))
+def test_offline_dataset_batches_sample_on_positive_and_train_on_labels(tiny_pi, tokenizer, policy_type):
+    """Bug 9 (review M5): a dataset batch carries `action`, which used to make it a training batch:
+    dropped-out and dataset-labelled prompts for select_action, or a KeyError without the advantage
+    column. Now sampling always uses the positive prompt and only the loss uses the labels."""
+    config = tiny_config(policy_type, tokenizer, indicator_dropout=0.5)
+    pre, _ = VARIANTS[policy_type][2](config, STATS)
+    torch.manual_seed(0)
+    policy = VARIANTS[policy_type][1](config).eval()
+    obs, action = observation(6), torch.rand(6, 4, 2, generator=torch.Generator().manual_seed(2))
+    env = pre(dict(obs))
+    offline = pre({**obs, ACTION: action})  # no advantage column: an offline evaluation batch
+    assert offline["task"] == env["task"] and all(t.count("Advantage: positive") == 1 for t in env["task"])
+    for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK, UNCONDITIONAL_TOKENS):
+        assert torch.equal(offline[key], env[key]), key
+    assert TRAINING_TOKENS not in offline
+    policy.reset()
+    torch.manual_seed(1)
+    from_env = policy.select_action(env)
+    policy.reset()
+    torch.manual_seed(1)
+    torch.testing.assert_close(policy.select_action(offline), from_env, rtol=0, atol=0)
+    with pytest.raises(KeyError, match="label-advantages"):
+        policy.forward(offline)
+
+    # With the column: the same sampling prompt; the training prompts follow the labels and dropout.
+    labels = torch.tensor([True, False] * 3)
+    torch.manual_seed(1)  # the dropout draws come from torch's global RNG, as in lerobot-train
+    labelled = pre({**obs, ACTION: action, "advantage_positive": labels})
+    assert torch.equal(labelled[OBS_LANGUAGE_TOKENS], env[OBS_LANGUAGE_TOKENS])
+    indicators = labelled[TRAINING_INDICATOR_KEY]
+    assert all(i is None or i == label for i, label in zip(indicators, labels.tolist(), strict=True))
+    assert None in indicators and True in indicators and False in indicators  # seed 1 gives every case
+    texts = decoded(tokenizer, labelled[TRAINING_TOKENS], labelled[TRAINING_ATTENTION_MASK])
+    positive = decoded(tokenizer, env[OBS_LANGUAGE_TOKENS], env[OBS_LANGUAGE_ATTENTION_MASK])
+    for text, pos, indicator in zip(texts, positive, indicators, strict=True):
+        replacement = {True: ", Advantage: positive", False: ", Advantage: negative", None: ""}[indicator]
+        assert text == pos.replace(", Advantage: positive", replacement)
+
+    # The loss trains on the training prompts, also in eval() (lerobot-train's validation pass):
+    # per sample it equals the stock loss on them, and differs from the one on the positive prompt
+    # exactly where the training prompt is not the positive one.
+    def loss(batch: dict, stock: bool = False) -> torch.Tensor:
+        torch.manual_seed(4)  # the same noise and time for every call
+        forward = super(RecapPolicyMixin, policy).forward if stock else policy.forward  # stock: PI05/PI0Policy's
+        return forward(batch, reduction="none")[0].detach()
+
+    ours = loss(labelled)
+    on_training = {**labelled, OBS_LANGUAGE_TOKENS: labelled[TRAINING_TOKENS],
+                   OBS_LANGUAGE_ATTENTION_MASK: labelled[TRAINING_ATTENTION_MASK]}  # fmt: skip
+    torch.testing.assert_close(ours, loss(on_training, stock=True), rtol=0, atol=1e-6)
+    same = torch.isclose(ours, loss(labelled, stock=True), rtol=0, atol=1e-6)
+    assert same.tolist() == [i is True for i in indicators]
 
 
 @pytest.mark.parametrize("policy_type", list(VARIANTS))
@@ -233,10 +329,22 @@ def test_guidance_on_tiny_policy(tiny_pi, tokenizer, policy_type):
     # The doubled batch: β = 1 reproduces the conditional policy, β = 0 the unconditional one.
     torch.testing.assert_close(guided(1.0), conditional, rtol=0, atol=1e-5)
     torch.testing.assert_close(guided(0.0), unconditional, rtol=0, atol=1e-5)
-    # predict_action_chunk follows config.cfg_beta.
-    policy.config.cfg_beta = 2.0
-    torch.manual_seed(1)
-    torch.testing.assert_close(policy.predict_action_chunk(batch), guided(2.0), rtol=0, atol=1e-6)
+
+    # Guidance itself, from the plain (unguided) sampler alone: with one Euler step from t = 1 the
+    # chunk is x_0 = noise − v, so the guided chunk noise − (v_u + β (v_c − v_u)) equals u + β (c − u)
+    # of the plain conditional and unconditional chunks c, u of the same noise. The guided run goes
+    # through predict_action_chunk, so this also checks that it follows config.cfg_beta.
+    noise = torch.randn(3, config.chunk_size, config.max_action_dim, generator=torch.Generator().manual_seed(5))
+
+    def one_step(b: dict) -> torch.Tensor:
+        return policy.predict_action_chunk(b, noise=noise.clone(), num_steps=1)
+
+    swap = {OBS_LANGUAGE_TOKENS: batch[UNCONDITIONAL_TOKENS], OBS_LANGUAGE_ATTENTION_MASK: batch[UNCONDITIONAL_ATTENTION_MASK]}
+    c, u = one_step(batch), one_step({**batch, **swap})  # cfg_beta = 1: the stock sampler
+    for beta in (2.0, 0.5):
+        policy.config.cfg_beta = beta
+        torch.testing.assert_close(one_step(batch), u + beta * (c - u), rtol=0, atol=1e-5)
+    assert not torch.allclose(u + 2.0 * (c - u), c, atol=1e-3)  # β = 2 is not plain conditioning
     del batch[UNCONDITIONAL_TOKENS]
     with pytest.raises(KeyError, match="unconditional prompt"):
         policy.predict_action_chunk(batch)

@@ -4,6 +4,7 @@ generated data, carry the env's success, are deterministic for a seed and merge 
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -57,6 +58,16 @@ def collected(policy, tmp_path_factory) -> tuple[Path, dict]:
 
 def _info(root: Path) -> dict:
     return json.loads((root / "meta/info.json").read_text())
+
+
+@pytest.fixture
+def no_simulation(monkeypatch) -> None:
+    """Any simulated rollout fails the test: the refusals below must come before the first step."""
+
+    def rollout(*args, **kwargs):
+        raise AssertionError("an episode was simulated before the bad input was refused")
+
+    monkeypatch.setattr(mw, "_rollout", rollout)
 
 
 def _assert_replays(root: Path, report: dict) -> None:
@@ -191,7 +202,48 @@ def test_merge_appends_rollouts_and_leaves_the_input_untouched(collected, genera
     assert not (tmp_path / "bad").exists()
 
 
-def test_bad_inputs_are_refused(policy, collected, tmp_path):
+def test_merge_into_an_output_dir_named_rollouts(generated, policy, tmp_path):
+    """Review B3: the scratch copy of the rollouts was `<staging>/rollouts`, the output's own path
+    when --output_dir ends in `rollouts`, so the merge failed on an existing directory."""
+    out = tmp_path / "rollouts"
+    source = DatasetSource("local/wcm_metaworld", str(generated))
+    report = rollouts.collect_rollouts(_cfg(policy, out, episodes=1, max_steps=3, merge_with=source))
+    assert _info(out)["total_episodes"] == 4 + 1 and report["first_episode_index"] == 4
+    assert json.loads((out / rollouts.ROLLOUTS_META_FILE).read_text()) == report
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rollouts"]  # no scratch copy left behind
+
+
+def _edited_copy(src: Path, dst: Path, edit) -> Path:
+    """A copy of the dataset at src whose info.json is changed by edit(info)."""
+    shutil.copytree(src, dst)
+    info = _info(dst)
+    edit(info)
+    (dst / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return dst
+
+
+def test_merge_problems_are_refused_before_simulating(generated, policy, tmp_path, no_simulation):
+    """What aggregate_datasets would refuse only after every rollout ran: the robot type, and a
+    feature entry that differs beyond dtype and shape (here the state's names)."""
+    robot = _edited_copy(generated, tmp_path / "robot", lambda info: info.update(robot_type="so100"))
+    with pytest.raises(ValueError, match="robot_type is 'so100'"):
+        rollouts.collect_rollouts(_cfg(policy, tmp_path / "a", merge_with=DatasetSource("x", str(robot))))
+
+    def rename_state(info: dict) -> None:
+        info["features"]["observation.state"]["names"] = ["a", "b", "c", "d"]
+
+    names = _edited_copy(generated, tmp_path / "names", rename_state)
+    with pytest.raises(ValueError, match=r"entries of \['observation\.state'\] differ"):
+        rollouts.collect_rollouts(_cfg(policy, tmp_path / "b", merge_with=DatasetSource("x", str(names))))
+
+    broken = _edited_copy(generated, tmp_path / "broken", lambda info: None)
+    (broken / rollouts.ROLLOUTS_META_FILE).write_text("{not json")
+    with pytest.raises(ValueError, match="wcm_rollouts.json is not valid JSON"):
+        rollouts.collect_rollouts(_cfg(policy, tmp_path / "c", merge_with=DatasetSource("x", str(broken))))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken", "names", "robot"]
+
+
+def test_bad_inputs_are_refused(policy, collected, tmp_path, no_simulation):
     from lerobot_wcm.cli import main
 
     with pytest.raises(ValueError, match="drawer-open-v3"):  # lists the valid names
@@ -204,4 +256,9 @@ def test_bad_inputs_are_refused(policy, collected, tmp_path):
         rollouts.collect_rollouts(_cfg(policy, tmp_path / "c", image_size=64))
     with pytest.raises(ValueError, match="--output_dir"):
         rollouts.collect_rollouts(_cfg(policy, None, merge_with=DatasetSource("x", str(collected[0]))))
+    # A repeated task would replay its reset states (they are keyed on the task name).
+    with pytest.raises(ValueError, match=r"--tasks lists \['button-press-v3'\] more than once"):
+        rollouts.collect_rollouts(_cfg(policy, tmp_path / "d", tasks=[TASK, "drawer-open-v3", TASK]))
+    with pytest.raises(ValueError, match="more than once"):  # also when only evaluating
+        rollouts.collect_rollouts(_cfg(policy, None, tasks=[TASK, TASK]))
     assert list(tmp_path.iterdir()) == []

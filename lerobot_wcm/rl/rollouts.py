@@ -24,6 +24,10 @@ Success rates per task and overall go to stdout and to meta/wcm_rollouts.json. W
 the output is a new dataset: the previous episodes first, then the rollouts (the previous
 dataset is only read). Without --output_dir nothing is written: the command is then a policy
 evaluator, also available as `evaluate_policy()`.
+
+Everything that could make the write or the merge fail is checked before the first simulated step
+(the output path, the merge input's features, fps, robot type and files, the policy's inputs), so
+that a mistake never costs a whole collection run.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import contextlib
 import hashlib
 import json
 import shutil
+import tempfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import MISSING, asdict, dataclass, field, fields
@@ -88,6 +93,13 @@ def _validate(cfg: CollectRolloutsConfig) -> None:
     mw._validate(_sim_config(cfg))
     if cfg.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+    repeated = sorted({t for t in cfg.tasks if cfg.tasks.count(t) > 1})
+    if repeated:
+        # Resets are keyed on the task name, so a repeat would record the same episodes again.
+        raise ValueError(
+            f"--tasks lists {repeated} more than once; its episodes would start from the same reset "
+            "states again. List each task once and raise --episodes for more episodes per task."
+        )
 
 
 def check_policy_fits_env(policy_config: Any, camera: str, image_size: int) -> None:
@@ -216,9 +228,13 @@ def _as_episodes(rollouts: Iterator, image_key: str, records: list[dict]) -> Ite
         yield ro.to_episode(task, ROLLOUT_KIND, reset_id, image_key)
 
 
-def _check_mergeable(cfg: CollectRolloutsConfig) -> Any:
-    """The metadata of --merge_with, after checking that the rollouts can be appended to it."""
+def _check_mergeable(cfg: CollectRolloutsConfig) -> tuple[Any, dict | None]:
+    """The metadata of --merge_with and its own rollouts report (None if it has none), after checking
+    everything `_merge` needs, so that the merge cannot fail once the rollouts have run."""
+    from lerobot.datasets.aggregate import merge_video_feature_info_for_aggregate, validate_all_metadata
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.feature_utils import features_equal_for_merge
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import DEFAULT_FEATURES
 
     src = cfg.merge_with
@@ -239,7 +255,50 @@ def _check_mergeable(cfg: CollectRolloutsConfig) -> Any:
         raise ValueError(
             f"{meta.root} is at {meta.fps} fps; set --action_repeat={mw.CONTROL_HZ // meta.fps} to match it."
         )
-    return meta
+    # The rest of what aggregate_datasets requires (every feature entry, names included; robot type),
+    # against the metadata the rollouts will have, built by LeRobot as write_dataset builds it.
+    with tempfile.TemporaryDirectory() as tmp:
+        rollout_meta = LeRobotDatasetMetadata.create(
+            repo_id=cfg.repo_id, fps=meta.fps, features=mw.dataset_features(cfg.camera, cfg.image_size),
+            root=Path(tmp) / "rollouts", use_videos=False,
+        )  # fmt: skip
+        a, b = meta.features, rollout_meta.features
+        differ = sorted(
+            k
+            for k in set(a) | set(b)
+            if k not in a or k not in b or not features_equal_for_merge({k: a[k]}, {k: b[k]})
+        )
+        if differ:
+            raise ValueError(
+                f"Cannot append rollouts to {meta.root}: the entries of {differ} differ (dataset: "
+                f"{ {k: a.get(k) for k in differ} }, rollouts: { {k: b.get(k) for k in differ} }). Merge with "
+                "a dataset written by the MetaWorld generator (`lerobot-wcm make-dataset`) or by collect-rollouts."
+            )
+        if meta.robot_type != rollout_meta.robot_type:
+            raise ValueError(
+                f"Cannot append rollouts to {meta.root}: its robot_type is {meta.robot_type!r}, the rollouts' "
+                f"{rollout_meta.robot_type!r}. Merge with a MetaWorld dataset."
+            )
+        try:  # LeRobot's own checks, should they ever go beyond the ones above
+            validate_all_metadata([meta, rollout_meta])
+            merge_video_feature_info_for_aggregate([meta, rollout_meta])
+        except ValueError as e:
+            raise ValueError(f"Cannot append rollouts to {meta.root}: {e}") from e
+    # The merge copies the data files: get the whole dataset now (a Hub dataset may have only its
+    # metadata locally), as the other tools do.
+    LeRobotDataset(src.repo_id, root=meta.root, revision=src.revision)
+    record = Path(meta.root) / ROLLOUTS_META_FILE
+    past = None
+    if record.is_file():
+        try:
+            past = json.loads(record.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(
+                f"{record} is not valid JSON ({e}): restore it, or merge with a copy without it."
+            ) from e
+        if not isinstance(past, dict):
+            raise ValueError(f"{record} holds a {type(past).__name__}, not a collect-rollouts report.")
+    return meta, past
 
 
 def _merge(previous: Any, part: Path, out: Path, repo_id: str) -> None:
@@ -255,12 +314,13 @@ def _merge(previous: Any, part: Path, out: Path, repo_id: str) -> None:
 
 def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
     """Run the rollouts of `cfg`, write them if `cfg.output_dir` is set; return the success report."""
+    # Every check that can fail comes before the first simulated step.
     _validate(cfg)
-    previous = None
+    previous = past = None
     if cfg.output_dir is not None:
         check_output_dir(cfg.output_dir)
         if cfg.merge_with is not None:
-            previous = _check_mergeable(cfg)
+            previous, past = _check_mergeable(cfg)
             check_output_dir(cfg.output_dir, [previous.root])
     elif cfg.merge_with is not None:
         raise ValueError("--merge_with needs an --output_dir for the merged dataset.")
@@ -280,15 +340,14 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
     meta = {"generator": "collect-rollouts", "policy": cfg.policy, "fps": fps}
     with atomic_output_dir(cfg.output_dir, [Path(previous.root)] if previous else []) as work:
         # With a merge the rollouts go to a scratch dataset next to the output first; the
-        # staging directory (and the scratch copy with it) is removed either way.
-        part = work if previous is None else work.parent / "rollouts"
+        # staging directory (and the scratch copy with it) is removed either way. The scratch
+        # name is the output's plus a suffix, so it can never be the output's own (review B3).
+        part = work if previous is None else work.with_name(f"{work.name}.part")
         with contextlib.closing(episodes):
             write_dataset(part, cfg.repo_id, fps, mw.dataset_features(cfg.camera, cfg.image_size), episodes, total, meta)
         report = _report(cfg, records)
         if previous is not None:
             _merge(previous, part, work, cfg.repo_id)
-            old = Path(previous.root) / ROLLOUTS_META_FILE
-            past = json.loads(old.read_text()) if old.is_file() else None
             report["merged_with"] = {**asdict(cfg.merge_with), "episodes": previous.total_episodes}
             report["first_episode_index"] = previous.total_episodes
             # The reports of the rounds already in the buffer, oldest first.

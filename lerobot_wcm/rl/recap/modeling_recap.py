@@ -1,9 +1,12 @@
 """RECAP policies: π0.5 and π0 with verified base-model loading and classifier-free guidance.
 
 Training is the stock flow-matching loss (also per sample, `forward(batch, reduction="none")`), on
-prompts that carry the advantage indicator (see processor_recap). At inference the prompt says
-"Advantage: positive"; with `cfg_beta != 1` every denoising step runs the conditional and the
-unconditional prompt as one doubled batch and combines v = v_u + β (v_c − v_u).
+the training prompts, which carry the dataset's advantage indicator (see processor_recap). Sampling
+(`select_action`, `predict_action_chunk`) uses the prompt that says "Advantage: positive"; with
+`cfg_beta != 1` every denoising step runs the conditional and the unconditional prompt as one
+doubled batch and combines v = v_u + β (v_c − v_u). Which prompt is used is decided by the method,
+not by train()/eval() or by what the batch holds: lerobot-train computes its validation loss in
+eval(), and offline evaluation samples from dataset batches that carry an action.
 """
 
 from __future__ import annotations
@@ -26,7 +29,12 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
-from lerobot_wcm.rl.recap.processor_recap import UNCONDITIONAL_ATTENTION_MASK, UNCONDITIONAL_TOKENS
+from lerobot_wcm.rl.recap.processor_recap import (
+    TRAINING_ATTENTION_MASK,
+    TRAINING_TOKENS,
+    UNCONDITIONAL_ATTENTION_MASK,
+    UNCONDITIONAL_TOKENS,
+)
 
 logger = logging.getLogger(__name__)
 P = TypeVar("P", bound="RecapPolicyMixin")
@@ -140,6 +148,22 @@ class RecapPolicyMixin:
                 "is a checkpoint of the same policy and variant (paligemma_variant, action_expert_variant)."
             )
         logger.info("Loaded and verified %d weight tensors from %s", len(state), name_or_path)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """The stock flow-matching loss on the training prompts (the dataset's indicator, or none)."""
+        missing = [k for k in (TRAINING_TOKENS, TRAINING_ATTENTION_MASK) if k not in batch]
+        if missing:
+            raise KeyError(
+                f"The RECAP loss needs the training prompt {missing}, which the RECAP preprocessor adds "
+                f"only to batches with the boolean column {self.config.advantage_key!r}: label the dataset "
+                "with `lerobot-wcm label-advantages` and train on the labelled copy."
+            )
+        training = {
+            **batch,
+            OBS_LANGUAGE_TOKENS: batch[TRAINING_TOKENS],
+            OBS_LANGUAGE_ATTENTION_MASK: batch[TRAINING_ATTENTION_MASK],
+        }
+        return super().forward(training, reduction=reduction)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:

@@ -1,9 +1,20 @@
 """RECAP processors: the stock π0.5 / π0 pipelines with the advantage indicator put into the prompt.
 
-Training batches get "Advantage: positive" or "Advantage: negative" after the task (from the
-boolean `advantage_positive` column), or, with probability `indicator_dropout`, no indicator.
-Inference inputs are conditioned on positive, and the tokenizer also emits the tokens of the
-unconditional prompt, which classifier-free guidance (`cfg_beta != 1`) needs.
+The preprocessor has no training or inference mode: it cannot know which one it serves, since
+lerobot-train, lerobot-eval and user code all call it before, and apart from, the policy. So every
+batch gets the prompts of both uses, and the policy method that consumes the batch picks:
+
+- `observation.language.tokens`: "Advantage: positive" after the task, what sampling
+  (`select_action`, `predict_action_chunk`) conditions on;
+- `observation.language.unconditional_tokens`: the prompt without indicator, for classifier-free
+  guidance (`cfg_beta != 1`);
+- `observation.language.training_tokens`, only when the batch has the boolean
+  `advantage_positive` column: "Advantage: positive" or "Advantage: negative" from that column, or,
+  with probability `indicator_dropout`, no indicator. The loss (`forward`) trains on these.
+
+So a dataset batch (which carries `action`, and maybe no advantage column) is still an inference
+input for `select_action`, and a training batch is a training input for `forward` even while
+lerobot-train's validation pass has the policy in eval().
 """
 
 from __future__ import annotations
@@ -38,6 +49,11 @@ POSITIVE, NEGATIVE = "Advantage: positive", "Advantage: negative"
 SEPARATOR = ", "
 UNCONDITIONAL_TOKENS = f"{OBS_LANGUAGE}.unconditional_tokens"
 UNCONDITIONAL_ATTENTION_MASK = f"{OBS_LANGUAGE}.unconditional_attention_mask"
+TRAINING_TOKENS = f"{OBS_LANGUAGE}.training_tokens"
+TRAINING_ATTENTION_MASK = f"{OBS_LANGUAGE}.training_attention_mask"
+# Complementary data from the indicator step to the tokenizer (and out into the batch): per sample,
+# True / False for the dataset's label, None where the indicator was dropped out.
+TRAINING_INDICATOR_KEY = "recap_training_indicator"
 
 Pipelines = tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
@@ -50,31 +66,41 @@ def with_indicator(task: str, positive: bool) -> str:
     return f"{task.strip()}{SEPARATOR}{POSITIVE if positive else NEGATIVE}"
 
 
-def without_positive_indicator(prompt: str) -> str:
-    """The formatted prompt with its (last) positive indicator removed.
-
-    The π formatters after the indicator step only add text around the task and never change the
-    indicator itself, so this equals the formatted prompt of the indicator-free task: exactly what
-    the dropped-out training samples looked like (pinned by tests/test_recap.py).
-    """
+def _replace_positive_indicator(prompt: str, replacement: str) -> str:
     head, found, tail = prompt.rpartition(SEPARATOR + POSITIVE)
     if not found:
         raise ValueError(
             f"Prompt {prompt!r} has no {POSITIVE!r}: the recap_advantage_indicator step must run before "
             "the tokenizer (build the pipeline with make_recap_pi05/pi0_pre_post_processors)."
         )
-    return head + tail
+    return head + replacement + tail
 
 
-def is_inference(transition: EnvTransition) -> bool:
-    """Training batches carry the action target; observations from a robot or an env do not."""
-    return transition.get(TransitionKey.ACTION) is None
+def without_positive_indicator(prompt: str) -> str:
+    """The formatted prompt with its (last) positive indicator removed.
+
+    The π formatters after the indicator step only add text around the task and never change the
+    indicator itself, so this equals the formatted prompt of the indicator-free task: exactly what
+    the dropped-out training samples look like (pinned by tests/test_recap.py).
+    """
+    return _replace_positive_indicator(prompt, "")
+
+
+def training_prompt(prompt: str, indicator: bool | None) -> str:
+    """The formatted positive prompt turned into a training prompt: kept for True, made negative for
+    False, without indicator for None (dropped out). As for `without_positive_indicator`, this equals
+    formatting the training task text itself."""
+    if indicator is None:
+        return without_positive_indicator(prompt)
+    return prompt if indicator else _replace_positive_indicator(prompt, SEPARATOR + NEGATIVE)
 
 
 @ProcessorStepRegistry.register("recap_advantage_indicator")
 @dataclass
 class AdvantageIndicatorStep(ProcessorStep):
-    """Puts the advantage indicator into the task text, before any formatting or tokenisation."""
+    """Puts the positive indicator into the task text, before any formatting or tokenisation, and,
+    for a batch with the advantage column, the per-sample training indicator (label or dropped out)
+    under `TRAINING_INDICATOR_KEY`, from which the tokenizer builds the training prompts."""
 
     indicator_dropout: float = 0.3
     advantage_key: str = POSITIVE_KEY
@@ -92,30 +118,23 @@ class AdvantageIndicatorStep(ProcessorStep):
         if data.get(self.task_key) is None:
             raise ValueError(f"RECAP needs the task text, but the batch has no {self.task_key!r}.")
         tasks = [data[self.task_key]] if isinstance(data[self.task_key], str) else list(data[self.task_key])
-        if is_inference(transition):
-            prompts = [with_indicator(task, True) for task in tasks]
-        else:
-            prompts = self._training_prompts(tasks, data)
+        new = {**data, self.task_key: [with_indicator(task, True) for task in tasks]}
+        # Without the column the batch can only be sampled from (an env or robot observation, or
+        # offline evaluation on an unlabelled dataset); the loss then asks for the column.
+        if self.advantage_key in data:
+            new[TRAINING_INDICATOR_KEY] = self._training_indicators(len(tasks), data[self.advantage_key])
         transition = transition.copy()
-        transition[TransitionKey.COMPLEMENTARY_DATA] = {**data, self.task_key: prompts}
+        transition[TransitionKey.COMPLEMENTARY_DATA] = new
         return transition
 
-    def _training_prompts(self, tasks: list[str], data: dict[str, Any]) -> list[str]:
-        if self.advantage_key not in data:
-            raise KeyError(
-                f"RECAP training needs the boolean column {self.advantage_key!r}, which this batch lacks: "
-                "label the dataset with `lerobot-wcm label-advantages` and train on the labelled copy."
-            )
-        positive = torch.as_tensor(data[self.advantage_key]).reshape(-1).bool().tolist()
-        if len(positive) != len(tasks):
-            raise ValueError(f"{len(tasks)} tasks but {len(positive)} {self.advantage_key!r} values.")
-        dropped = (torch.rand(len(tasks), generator=self._generator) < self.indicator_dropout).tolist()
-        # The dropped-out task is stripped like the conditioned one, so that at inference the
-        # unconditional prompt (the conditioned one minus its indicator) matches it exactly.
-        return [
-            task.strip() if drop else with_indicator(task, pos)
-            for task, pos, drop in zip(tasks, positive, dropped, strict=True)
-        ]
+    def _training_indicators(self, n: int, labels: Any) -> list[bool | None]:
+        positive = torch.as_tensor(labels).reshape(-1).bool().tolist()
+        if len(positive) != n:
+            raise ValueError(f"{n} tasks but {len(positive)} {self.advantage_key!r} values.")
+        dropped = (torch.rand(n, generator=self._generator) < self.indicator_dropout).tolist()
+        # A dropped-out sample is trained on the task without indicator, stripped like the
+        # conditioned one, so that the unconditional prompt of CFG matches it exactly.
+        return [None if drop else pos for pos, drop in zip(positive, dropped, strict=True)]
 
     def get_config(self) -> dict[str, Any]:
         return {
@@ -134,18 +153,28 @@ class AdvantageIndicatorStep(ProcessorStep):
 @ProcessorStepRegistry.register("recap_tokenizer")
 @dataclass
 class RecapTokenizerStep(TokenizerProcessorStep):
-    """LeRobot's tokenizer step; at inference it also tokenises the unconditional prompt."""
+    """LeRobot's tokenizer step on the positive prompt; it also tokenises the unconditional prompt
+    and, where the indicator step left training indicators, the training prompts."""
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         observation = super().observation(observation)
-        if not is_inference(self.transition):
-            return observation
-        unconditional = [without_positive_indicator(p) for p in self.get_task(self.transition)]
-        tokens = self._tokenize_text(unconditional)
-        device = self._detect_device(self.transition)
-        observation[UNCONDITIONAL_TOKENS] = tokens["input_ids"].to(device)
-        observation[UNCONDITIONAL_ATTENTION_MASK] = tokens["attention_mask"].to(device, dtype=torch.bool)
+        prompts = self.get_task(self.transition)
+        self._add_tokens(observation, UNCONDITIONAL_TOKENS, UNCONDITIONAL_ATTENTION_MASK,
+                         [without_positive_indicator(p) for p in prompts])  # fmt: skip
+        data = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        indicators = data.get(TRAINING_INDICATOR_KEY)
+        if indicators is not None:
+            training = [training_prompt(p, i) for p, i in zip(prompts, indicators, strict=True)]
+            self._add_tokens(observation, TRAINING_TOKENS, TRAINING_ATTENTION_MASK, training)
         return observation
+
+    def _add_tokens(
+        self, observation: dict[str, Any], tokens_key: str, mask_key: str, texts: list[str]
+    ) -> None:
+        tokens = self._tokenize_text(texts)
+        device = self._detect_device(self.transition)
+        observation[tokens_key] = tokens["input_ids"].to(device)
+        observation[mask_key] = tokens["attention_mask"].to(device, dtype=torch.bool)
 
 
 @contextmanager
