@@ -65,13 +65,47 @@ def test_from_pretrained_round_trip_is_bit_exact(trained, labelled_dataset, tmp_
     from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
     critic, pre = load_critic(trained)
-    batch = pre(_batches(critic, labelled_dataset, n=1)[0])
+    raw = _batches(critic, labelled_dataset, n=1)[0]
+    batch = pre(dict(raw))
     critic.save_pretrained(tmp_path / "copy")
     again = WCMRewardModel.from_pretrained(tmp_path / "copy")
+    assert torch.equal(critic.compute_reward(batch), again.compute_reward(batch))
+    # The copy carries the processors load_critic attached, so it loads as a whole too.
+    again, again_pre = load_critic(tmp_path / "copy")
+    assert torch.equal(again_pre(dict(raw))["observation.state"], batch["observation.state"])
     assert torch.equal(critic.compute_reward(batch), again.compute_reward(batch))
     assert again.config.return_definition == critic.config.return_definition
     rd = again.config.return_definition
     assert rd.raw_min and rd.denormalize(1.0, rd.tasks[0]) == pytest.approx(rd.raw_max[rd.tasks[0]])
+
+
+def test_the_critic_builds_the_processors_lerobot_train_saves(trained, tmp_path):
+    # lerobot-train writes (and pushes) its own processors over the critic's: they must be equal,
+    # so the checkpoint and the Hub repo agree whichever wrote last.
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets.factory import make_train_eval_datasets
+    from lerobot.rewards import make_reward_model
+    from safetensors.torch import load_file
+
+    from lerobot_wcm.critic.loading import resolve_pretrained_dir
+
+    ckpt = Path(resolve_pretrained_dir(trained))
+    # The calls lerobot-train makes: its dataset factory (which swaps in ImageNet camera stats)
+    # and make_reward_model with that dataset's stats and metadata.
+    cfg = TrainPipelineConfig.from_pretrained(ckpt)
+    dataset, _ = make_train_eval_datasets(cfg)
+    critic = make_reward_model(cfg.reward_model, dataset_stats=dataset.meta.stats, dataset_meta=dataset.meta)
+    critic.save_pretrained(tmp_path / "own")
+    ours = {p.name for p in (tmp_path / "own").glob("policy_*processor*")}
+    assert {"policy_preprocessor.json", "policy_postprocessor.json"} <= ours
+    assert ours == {p.name for p in ckpt.glob("policy_*processor*")}
+    for name in sorted(ours):
+        if name.endswith(".json"):
+            assert json.loads((tmp_path / "own" / name).read_text()) == json.loads((ckpt / name).read_text()), name
+        else:
+            mine, theirs = load_file(tmp_path / "own" / name), load_file(ckpt / name)
+            assert mine.keys() == theirs.keys(), name
+            assert all(torch.equal(mine[k], theirs[k]) for k in mine), name
 
 
 def test_mismatched_checkpoint_config_is_refused(trained):

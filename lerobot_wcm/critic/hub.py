@@ -2,7 +2,9 @@
 
 The card is rendered from `hub_cards/wcm_critic.md` (shipped inside the package as
 `lerobot_wcm.hub_cards`) with YAML metadata that the Hub indexes: library, tags, dataset, and the
-critic's K, λ, η, encoder and return definition.
+critic's K, λ, η, encoder and return definition. A pushed critic carries its pre- and
+post-processors (`policy_preprocessor.json`, `policy_postprocessor.json` and their state files),
+which `load_critic(repo_id)` needs.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from tempfile import TemporaryDirectory
 from typing import TYPE_CHECKING, Any
 
 from huggingface_hub import HfApi, ModelCard, ModelCardData
+from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
 if TYPE_CHECKING:
     from lerobot.rewards.pretrained import PreTrainedRewardModel
@@ -21,6 +24,9 @@ if TYPE_CHECKING:
     from lerobot_wcm.critic.configuration_wcm import WCMConfig
 
 CARD_TEMPLATE = "wcm_critic.md"
+# The names lerobot-train saves and pushes its processors under, so both paths write the same files.
+PREPROCESSOR_FILE = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
+POSTPROCESSOR_FILE = f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
 
 
 def _encoder_name(config: WCMConfig) -> str:
@@ -83,22 +89,39 @@ def render_model_card(
     return card
 
 
+def require_processors(critic: PreTrainedRewardModel, repo_id: str) -> None:
+    """Refuse to push a critic that has no processors: `load_critic(repo_id)` could not load it."""
+    # Duck-typed (WCMRewardModel.preprocessor/postprocessor): importing modeling_wcm here would
+    # close an import cycle, since modeling_wcm imports this module.
+    if getattr(critic, "preprocessor", None) is None or getattr(critic, "postprocessor", None) is None:
+        raise ValueError(
+            f"This critic has no pre/post-processors, so {repo_id!r} would hold no {PREPROCESSOR_FILE} and "
+            f"load_critic({repo_id!r}) would fail. Give it the normalisation stats of the dataset it was trained "
+            "on: build it with WCMRewardModel(config, dataset_stats=meta.stats) (as lerobot-train does), load it "
+            "with load_critic(<training output dir>), or set `critic.preprocessor, critic.postprocessor = "
+            "make_wcm_pre_post_processors(critic.config, meta.stats)` (lerobot_wcm.critic.processor_wcm)."
+        )
+
+
 def push_critic(critic: PreTrainedRewardModel, repo_id: str | None, train_cfg: Any = None, private: bool | None = None) -> str:
-    """Upload a critic (weights, config, card, and the train config if given) in one commit."""
+    """Upload a critic (weights, config, processors, card, and the train config if given) in one commit."""
     if not repo_id:
         raise ValueError("No repo_id to push to: pass --reward_model.repo_id=<user/name>.")
+    require_processors(critic, repo_id)  # before create_repo: no empty repo on refusal
     api = HfApi()
     repo_id = api.create_repo(repo_id=repo_id, private=critic.config.private if private is None else private, exist_ok=True).repo_id
     with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
         folder = Path(tmp) / "critic"
-        critic.save_pretrained(folder)  # weights, config and README.md (see WCMRewardModel._save_pretrained)
+        # Weights, config, processors and README.md (see WCMRewardModel._save_pretrained).
+        critic.save_pretrained(folder)
         if train_cfg is not None:
             train_cfg.save_pretrained(folder)
         info = api.upload_folder(
             repo_id=repo_id,
             repo_type="model",
             folder_path=folder,
-            commit_message="Upload WCM critic: weights, config and model card",
+            commit_message="Upload WCM critic: weights, config, processors and model card",
+            # Covers the processors too: policy_*processor.json and their *.safetensors state files.
             allow_patterns=["*.safetensors", "*.json", "*.yaml", "*.md"],
         )
     logging.info("Critic pushed to %s", info.repo_url.url)

@@ -8,8 +8,9 @@ z_{t+1} = z_t + Δ(h_t, a_t).
 
 Training samples are chunks: K-1 frames of history, L = chunk_size consecutive target frames
 and one more frame (the last target's successor). Every frame of the chunk is encoded once, the
-latents are unfolded into one K-window per target, and the losses apply at every target that
-exists. Each target's value therefore equals what the critic computes on that frame's own
+latents are unfolded into one K-window per frame, and the losses apply wherever their target
+exists: the value at all L+1 windows (the successor's window included), the world prediction at
+the L windows that have a successor. Each target's value therefore equals what the critic computes on that frame's own
 K-window at inference; `tests/test_chunked.py` checks this. Positions inside a window are counted
 from the first frame that exists (padding at an episode start is masked out of the attention).
 """
@@ -28,6 +29,7 @@ from torch import Tensor, nn
 from lerobot_wcm.constants import RETURN_KEY, RETURNS_META_FILE
 from lerobot_wcm.critic.configuration_wcm import WCMConfig
 from lerobot_wcm.critic.encoders import ObservationEncoder
+from lerobot_wcm.critic.inputs import check_frames
 from lerobot_wcm.critic.language import TextConditioner
 from lerobot_wcm.critic.sigreg import SIGReg
 from lerobot_wcm.data.latents import apply_latent_cache, check_latent_cache
@@ -220,6 +222,20 @@ class WCMRewardModel(PreTrainedRewardModel):
             check_latent_cache(self.model.obs_encoder.encoder.backbone, dataset_meta)
         self._init_return_tables()
         self.register_buffer("_step", torch.zeros((), dtype=torch.long), persistent=False)
+        # The critic keeps the processors it was trained with, so that every save (checkpoints,
+        # push_to_hub, push_critic) writes them next to the weights and `load_critic(repo_id)`
+        # finds them. lerobot-train passes the same stats to make_reward_pre_post_processors, so
+        # these equal the processors it then writes and pushes over them (no conflict).
+        # Without stats (a critic built in Python) there are none, and pushing refuses.
+        from lerobot.processor import PolicyProcessorPipeline
+
+        from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
+
+        self.preprocessor: PolicyProcessorPipeline | None = None
+        self.postprocessor: PolicyProcessorPipeline | None = None
+        stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        if stats is not None:
+            self.preprocessor, self.postprocessor = make_wcm_pre_post_processors(config, stats)
 
     def _init_return_tables(self) -> None:
         rd = self.config.return_definition
@@ -236,15 +252,17 @@ class WCMRewardModel(PreTrainedRewardModel):
         obs: dict[str, Tensor] = {}
         latents = self.config.latent_features or {}
         for key in self.config.observation_keys:
-            feature_ndim = len(self.config.input_features[key].shape)
+            shape = None  # the feature's own shape, from input_features
             if key not in batch and latents.get(key) in batch:  # a latent-cache training batch
-                key, feature_ndim = latents[key], 1
+                key, shape = latents[key], (self._latent_dim(),)
             if key not in batch:
                 raise KeyError(
                     f"Batch has no {key!r}; this critic reads {self.config.observation_keys}. "
                     "Check the dataset's features against the critic's config (input_features)."
                 )
-            x = batch[key]
+            # Shape, dtype and pixel scale against what the critic was trained on; uint8 -> [0, 1].
+            x = check_frames(self.config, key, batch[key], shape)
+            feature_ndim = len(shape or self.config.input_features[key].shape)
             if x.dim() == feature_ndim + 1:  # [B, ...]: one frame per sample
                 x = x.unsqueeze(1)
             if x.dim() != feature_ndim + 2 or x.shape[1] < k:
@@ -268,6 +286,10 @@ class WCMRewardModel(PreTrainedRewardModel):
         if isinstance(tasks, str):
             tasks = [tasks] * b
         return obs, list(tasks), valid
+
+    def _latent_dim(self) -> int:
+        """Feature size of the frozen tower, i.e. of a cached-latent column `observation.latents.*`."""
+        return int(self.model.obs_encoder.encoder.backbone.feature_dim)
 
     def window_returns(self, returns_t: Tensor, tasks: list[str], n_windows: int) -> Tensor:
         """Normalised returns G_{t+n}, n = 0..W-1, of the windows' last frames, from G_t alone.
@@ -347,7 +369,9 @@ class WCMRewardModel(PreTrainedRewardModel):
         """V_t for each sample (normalised return space, [-1, 1]) from its K-frame history.
 
         t is the frame at position K-1 of the batch's frames: the last one of an inference
-        window of K frames, the sample's own frame in a training chunk.
+        window of K frames, the sample's own frame in a training chunk. Each observation must have
+        its `input_features` shape; images may be uint8 (0..255) or float in [0, 1]
+        (`lerobot_wcm.critic.inputs.check_frames`).
         """
         return self._run(batch, with_losses=False).value[:, 0]
 
@@ -380,19 +404,34 @@ class WCMRewardModel(PreTrainedRewardModel):
         return model
 
     def _save_pretrained(self, save_directory: Path) -> None:
-        # Every saved critic (checkpoints included) carries its model card, so `push_to_hub`
-        # (HubMixin: save_pretrained + upload_folder) uploads weights, config and card together.
-        from lerobot_wcm.critic.hub import render_model_card
+        # Every saved critic (checkpoints included) carries its processors and model card, so
+        # `push_to_hub` (HubMixin: save_pretrained + upload_folder) and push_critic upload
+        # everything `load_critic(repo_id)` needs. In a lerobot-train checkpoint, save_checkpoint
+        # then writes its own (equal) processors over these.
+        from lerobot_wcm.critic.hub import POSTPROCESSOR_FILE, PREPROCESSOR_FILE, render_model_card
 
         super()._save_pretrained(save_directory)
+        # An explicit file name: load_critic looks for these names whatever the pipelines are called.
+        if self.preprocessor is not None:
+            self.preprocessor.save_pretrained(save_directory, config_filename=PREPROCESSOR_FILE)
+        if self.postprocessor is not None:
+            self.postprocessor.save_pretrained(save_directory, config_filename=POSTPROCESSOR_FILE)
         card = render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
         card.save(str(Path(save_directory) / "README.md"))
+
+    def push_to_hub(self, repo_id: str, **kwargs: Any) -> Any:
+        """HubMixin.push_to_hub (save_pretrained + upload_folder), refused for a critic without processors."""
+        from lerobot_wcm.critic.hub import require_processors
+
+        require_processors(self, repo_id)  # before HubMixin creates the repo
+        return super().push_to_hub(repo_id, **kwargs)
 
     def push_model_to_hub(self, cfg: Any, state_dict: Any = None, dataset_meta: Any = None, **kwargs: Any) -> None:
         # LeRobot 0.6.1's lerobot-train calls push_model_to_hub(cfg, state_dict=..., dataset_meta=...)
         # but PreTrainedRewardModel.push_model_to_hub takes only cfg (a TypeError at the end of
         # training). This override accepts both. The state dict is only needed under FSDP, which
-        # a critic of this size never uses.
+        # a critic of this size never uses. push_critic uploads the critic's processors too;
+        # lerobot-train's own preprocessor/postprocessor.push_to_hub that follow re-upload equal files.
         from lerobot_wcm.critic.hub import push_critic
 
         push_critic(self, repo_id=self.config.repo_id, train_cfg=cfg)
