@@ -10,8 +10,10 @@
    factory inside `train()`, after plugin discovery, so it sees the wrapped one.
 3. lerobot-train calls `push_model_to_hub(cfg, state_dict=..., dataset_meta=...)` on reward models,
    whose base class accepts only `cfg`: overridden in `WCMRewardModel.push_model_to_hub`.
+4. On `--resume=true`, lerobot-train gives a reward model's processor factory no `dataset_stats`
+   (only `dataset_meta`): `make_wcm_pre_post_processors` takes the stats from the metadata.
 
-`apply_workarounds()` applies 1 and 2. It runs at the plugin's two entry points, the discovery shim
+`apply_workarounds()` applies 1 and 2; 3 and 4 live in the one function they fix. It runs at the plugin's two entry points, the discovery shim
 `lerobot_policy_wcm` (which every LeRobot command imports) and `lerobot_wcm.cli.main`, so no
 configuration module has an import-time side effect beyond registering its type.
 """

@@ -87,3 +87,26 @@ def test_upstream_sample_weighting_still_lacks_awr_and_is_imported_late():
         raise AssertionError("LeRobot now knows sample weighting 'awr'")
     # lerobot-train must look the factory up at call time, after plugin discovery, to see our wrapper.
     assert "from lerobot.utils.sample_weighting import make_sample_weighter" in inspect.getsource(lerobot_train.train)
+
+
+def test_upstream_resume_still_drops_reward_model_stats_and_our_factory_restores_them(labelled_meta):
+    from lerobot.scripts import lerobot_train
+
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+    from lerobot_wcm.critic.modeling_wcm import fill_config_from_dataset
+    from lerobot_wcm.critic.processor_wcm import make_wcm_pre_post_processors
+
+    # lerobot-train passes dataset_stats only when not resuming from a pretrained path.
+    assert '(processor_pretrained_path and not cfg.resume) or not processor_pretrained_path' in inspect.getsource(
+        lerobot_train.train
+    )
+    config = WCMConfig(text_encoder=None, device="cpu")
+    fill_config_from_dataset(config, labelled_meta)
+    state = torch.tensor([[0.25, 0.75]])
+    batch = {"observation.state": state, "task": ["reach the red target"]}
+    resumed, _ = make_wcm_pre_post_processors(config, dataset_meta=labelled_meta)  # what resume passes
+    fresh, _ = make_wcm_pre_post_processors(config, dataset_stats=labelled_meta.stats)
+    stats = labelled_meta.stats["observation.state"]
+    expected = (state - torch.as_tensor(stats["mean"]).float()) / torch.as_tensor(stats["std"]).float()
+    assert torch.allclose(resumed(batch)["observation.state"], expected, atol=1e-5)
+    assert torch.allclose(fresh(batch)["observation.state"], expected, atol=1e-5)

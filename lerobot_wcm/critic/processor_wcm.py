@@ -30,6 +30,12 @@ def make_wcm_pre_post_processors(
 
     The `return` column passes through as complementary data (see `lerobot_wcm.compat`).
     """
+    if dataset_stats is None and kwargs.get("dataset_meta") is not None:
+        # LeRobot 0.6.1 workaround: on `--resume=true`, lerobot-train passes a reward model's
+        # factory the dataset metadata but not `dataset_stats` (lerobot_train.py builds
+        # processor_kwargs for policies, which reload their saved processors), so a resumed critic
+        # would train on unnormalised state and action. Take the same stats from the metadata.
+        dataset_stats = kwargs["dataset_meta"].stats
     pre = [
         AddBatchDimensionProcessorStep(),
         DeviceProcessorStep(device=config.device),
