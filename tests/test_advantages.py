@@ -110,3 +110,127 @@ def test_bad_inputs_are_refused(trained, toy_dataset, labelled_dataset, advantag
     with pytest.raises(ValueError, match="--positive_fraction"):
         run(labelled_dataset, positive_fraction=1.0)
     assert not (tmp_path / "o").exists()
+
+
+def _copy_with_definition(src, dst, **change):
+    """A copy of a labelled dataset whose meta/wcm_returns.json definition has `change` applied."""
+    import shutil
+
+    from lerobot_wcm.constants import RETURNS_META_FILE
+
+    shutil.copytree(src, dst)
+    record = json.loads((dst / RETURNS_META_FILE).read_text())
+    record["definition"] |= change
+    (dst / RETURNS_META_FILE).write_text(json.dumps(record))
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("change", "line"),
+    [
+        ({"gamma": 0.99}, "gamma: dataset 0.99, critic 1.0"),
+        ({"normalization": "task"}, "normalization: dataset 'task', critic 'global'"),
+        ({"c_fail": {"reach the blue target": 300.0, "reach the red target": 60.0}}, "c_fail['reach the blue target']: dataset 300.0, critic 60.0"),
+        ({"raw_min": {"reach the blue target": -119.0, "reach the red target": -120.0}}, "raw_min['reach the red target']: dataset -120.0, critic -119.0"),
+    ],
+)
+def test_a_dataset_labelled_with_another_return_definition_is_refused(change, line, trained, labelled_dataset, tmp_path):
+    # B1: the rewards (dataset's C_fail, γ) were added to V denormalised with the critic's constants.
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    critic_def = json.loads((labelled_dataset / "meta" / "wcm_returns.json").read_text())["definition"]
+    assert critic_def["c_fail"] == {"reach the blue target": 60.0, "reach the red target": 60.0}  # what `line` assumes
+    data = _copy_with_definition(labelled_dataset, tmp_path / "data", **change)
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(data)), output_dir=tmp_path / "o")
+    with pytest.raises(ValueError) as e:
+        label_advantages(cfg)
+    msg = str(e.value)
+    assert line in msg and "retrain the critic" in msg and "lerobot-wcm label-returns --gamma=1" in msg
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_relabelled_dataset_with_another_c_fail_is_refused(trained, toy_dataset, tmp_path):
+    """The real case: the same episodes labelled again with --c_fail=300 (so C_fail and min differ)."""
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns
+
+    data = label_returns(LabelReturnsConfig(DatasetSource("local/toy", str(toy_dataset)), tmp_path / "data", c_fail=300))
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(data)), output_dir=tmp_path / "o")
+    with pytest.raises(ValueError, match=r"(?s)c_fail\['reach the blue target'\]: dataset 300\.0, critic 60\.0.*raw_min"):
+        label_advantages(cfg)
+    assert not (tmp_path / "o").exists()
+
+
+def test_gamma_flag_is_gone_the_critics_gamma_is_used(trained, labelled_dataset, tmp_path):
+    # Overriding γ broke consistency with the γ the critic's values were trained for (B1).
+    from lerobot_wcm.data.advantages import main
+
+    with pytest.raises(SystemExit):
+        main([f"--critic={trained}", "--dataset.repo_id=x", f"--dataset.root={labelled_dataset}", "--gamma=0.9", f"--output_dir={tmp_path / 'o'}"])
+    assert not (tmp_path / "o").exists()
+
+
+def _perfect_values(dataset, nan_at=None):
+    """EpisodeValues whose V is the dataset's own return (a perfect critic), optionally NaN at (episode, frame)."""
+    from lerobot_wcm.evaluation.metrics import EpisodeValues
+
+    cols = dataset.hf_dataset.with_format("numpy")
+    ep = np.asarray(cols["episode_index"]).reshape(-1)
+    ret = np.asarray(cols["return"], np.float64).reshape(-1)
+    success = np.asarray(cols["episode_success"]).reshape(-1)
+    out = []
+    for e in range(dataset.meta.total_episodes):
+        values = ret[ep == e].copy()
+        if nan_at is not None and nan_at[0] == e:
+            values[nan_at[1]] = np.nan
+        out.append(EpisodeValues(e, values, ret[ep == e], bool(success[ep == e][0])))
+    return out
+
+
+@pytest.mark.parametrize("where", ["value", "reward"])
+def test_a_nan_value_or_reward_is_an_error_naming_episode_and_frame(where, trained, labelled_dataset, tmp_path, monkeypatch):
+    # B6: a NaN made the percentile threshold NaN, so every frame of the task was labelled negative.
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    import lerobot_wcm.evaluation.values as values_mod
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    data = tmp_path / "data"
+    shutil.copytree(labelled_dataset, data)
+    if where == "reward":
+        (path,) = (data / "data").rglob("*.parquet")
+        table = pq.read_table(path)
+        ep, t = table["episode_index"].to_numpy(), table["frame_index"].to_numpy()
+        reward = table["reward"].to_numpy().copy()
+        reward[(ep == 2) & (t == 3)] = np.nan
+        i = table.schema.get_field_index("reward")
+        pq.write_table(table.set_column(i, table.schema.field(i), pa.array(reward, type=pa.float32())), path)
+    # The trained critic is replaced by a perfect one, NaN at episode 2 frame 3 for the value case.
+    nan_at = (2, 3) if where == "value" else None
+    monkeypatch.setattr(values_mod, "episode_values", lambda critic, pre, dataset, batch_size=128: _perfect_values(dataset, nan_at))
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(data)), output_dir=tmp_path / "o")
+    what = "the critic's value" if where == "value" else "the dataset's reward"
+    with pytest.raises(ValueError, match=rf"Episode 2: {what} is nan at frame 3 \(1 non-finite frames: \[3\]\)"):
+        label_advantages(cfg)
+    assert not (tmp_path / "o").exists()
+
+
+def test_perfect_critic_gives_zero_monte_carlo_advantage(trained, labelled_dataset, tmp_path, monkeypatch):
+    """The checks above let a clean labelling through: V = G gives A = 0 for N = inf on every frame."""
+    import pandas as pd
+
+    import lerobot_wcm.evaluation.values as values_mod
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    monkeypatch.setattr(values_mod, "episode_values", lambda critic, pre, dataset, batch_size=128: _perfect_values(dataset))
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(labelled_dataset)), output_dir=tmp_path / "o", n_step=math.inf)
+    out = label_advantages(cfg)
+    df = pd.concat(pd.read_parquet(f) for f in sorted((out / "data").rglob("*.parquet")))
+    np.testing.assert_allclose(df["advantage"].to_numpy(), 0.0, atol=1e-5)

@@ -1,7 +1,7 @@
 """`lerobot-wcm label-advantages`: a dataset copy with a critic's values and N-step advantages.
 
     lerobot-wcm label-advantages --critic=PATH_OR_HUB_ID --dataset.repo_id=user/data_returns \
-        [--dataset.root=PATH] [--n_step=10 | --n_step=inf] [--gamma=1.0] \
+        [--dataset.root=PATH] [--n_step=10 | --n_step=inf] \
         [--positive_fraction=0.3] [--threshold=per_task|global] --output_dir=PATH
 
 A_t = norm(Σ_{k<N} γ^k r_{t+k}) + γ^N V_{t+N} − V_t (RECAP, π*0.6), with V from the critic over
@@ -11,6 +11,11 @@ task's normalisation factor, so advantages live in the critic's units. New colum
 `advantage` and `advantage_positive` (above the per-task, or global, percentile that leaves
 `positive_fraction` of the frames positive). The thresholds and the fractions positive per task and
 per episode kind go to meta/wcm_advantages.json, a histogram to meta/wcm_advantages.png.
+
+γ is the critic's (there is no --gamma: any other γ is inconsistent with the values). The
+dataset's return definition (meta/wcm_returns.json: C_fail, γ, normalisation, min-max constants)
+must equal the critic's, or the dataset is refused: its rewards would be on another scale than the
+critic's values. A NaN or infinite value, reward or advantage is refused, naming episode and frame.
 """
 
 from __future__ import annotations
@@ -52,8 +57,6 @@ class LabelAdvantagesConfig:
     output_repo_id: str | None = None
     # N of the N-step advantage; inf gives the Monte Carlo advantage G_t - V_t.
     n_step: float = 10
-    # Discount; None uses the return definition's (the γ the critic was trained for).
-    gamma: float | None = None
     # Fraction of frames labelled advantage_positive (RECAP: the top 30%).
     positive_fraction: float = 0.3
     # "per_task": one percentile threshold per task; "global": one for the whole dataset.
@@ -91,8 +94,6 @@ def _validate(cfg: LabelAdvantagesConfig) -> None:
         raise ValueError(f"--positive_fraction must be in (0, 1), got {cfg.positive_fraction}")
     if not (math.isinf(cfg.n_step) or (cfg.n_step >= 1 and float(cfg.n_step).is_integer())):
         raise ValueError(f"--n_step must be a positive integer or inf, got {cfg.n_step}")
-    if cfg.gamma is not None and not 0.0 < cfg.gamma <= 1.0:
-        raise ValueError(f"--gamma must be in (0, 1], got {cfg.gamma}")
 
 
 def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
@@ -101,6 +102,7 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.data.returns import check_same_definition, read_return_definition
     from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_values
 
     _validate(cfg)
@@ -115,9 +117,11 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
     if REWARD_KEY not in meta.features:
         raise ValueError("The dataset has no `reward` column: label it first with `lerobot-wcm label-returns`.")
     definition = critic.config.return_definition
-    if definition is None:
-        raise ValueError("The critic has no return definition; train it on a dataset labelled by `label-returns`.")
-    gamma = definition.gamma if cfg.gamma is None else cfg.gamma
+    # The rewards come from the dataset, V from the critic: both must use one return definition.
+    check_same_definition(
+        read_return_definition(meta.root), definition, dataset=f"dataset {src.repo_id} at {meta.root}", critic=f"critic {cfg.critic}"
+    )
+    gamma = definition.gamma
 
     dataset = LeRobotDataset(src.repo_id, root=meta.root, revision=src.revision)
     episodes = episode_values(critic, pre, dataset, batch_size=cfg.batch_size)
@@ -137,8 +141,12 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
         rows = np.arange(int(info["dataset_from_index"]), int(info["dataset_to_index"]))
         task = tasks[rows[0]]
         scale, _ = definition.scale_offset(task)
+        # A NaN would make the percentile threshold NaN and every frame of the task negative.
+        _check_finite(ep.values, "the critic's value", ep.episode_index, "the critic or its inputs are broken")
+        _check_finite(rewards[rows], "the dataset's reward", ep.episode_index, "relabel it with `lerobot-wcm label-returns`")
         raw = n_step_advantages(definition.denormalize(ep.values, task), rewards[rows], cfg.n_step, gamma)
         value[rows], advantage[rows] = ep.values, scale * raw
+        _check_finite(advantage[rows], "the advantage", ep.episode_index, "check the critic's return constants")
     thresholds = positive_thresholds(advantage, tasks, cfg.positive_fraction, cfg.threshold)
     positive = advantage > np.array([thresholds[t] for t in tasks])
 
@@ -170,6 +178,16 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
         for key, frac in fractions.items():
             logger.info("advantage_positive by %s %-32s %.3f", name, key, frac)
     return out
+
+
+def _check_finite(x: np.ndarray, what: str, episode: int, fix: str) -> None:
+    """Refuse NaN or inf in one episode's per-frame array, naming the episode and its frames."""
+    bad = np.flatnonzero(~np.isfinite(np.asarray(x, np.float64).reshape(-1)))
+    if len(bad):
+        raise ValueError(
+            f"Episode {episode}: {what} is {np.asarray(x).reshape(-1)[bad[0]]} at frame {int(bad[0])} "
+            f"({len(bad)} non-finite frames: {bad[:10].tolist()}); nothing was written. Fix: {fix}."
+        )
 
 
 def _plot_histogram(advantage: np.ndarray, tasks: np.ndarray, thresholds: dict[str, float], path: Path) -> None:

@@ -28,7 +28,7 @@ from lerobot_wcm.constants import (
     SUCCESS_CANDIDATES,
 )
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
-from lerobot_wcm.data.returns import ReturnDefinition, compute_returns
+from lerobot_wcm.data.returns import check_return_settings, compute_returns
 
 logger = logging.getLogger(__name__)
 NEW_COLUMNS = (RETURN_KEY, RETURN_RAW_KEY, REWARD_KEY, EPISODE_SUCCESS_KEY)
@@ -59,9 +59,18 @@ def labels_from_json(path: Path, episodes: list[int]) -> dict[int, bool]:
         raise ValueError(f"{path} must hold a JSON object {{episode_index: true|false}}.")
     labels: dict[int, bool] = {}
     for key, value in raw.items():
+        try:
+            ep = int(key)
+        except ValueError:
+            raise ValueError(
+                f"{path}: key {key!r} is not an episode index. Keys must be the integer episode indices, "
+                'e.g. {"0": true, "1": false}.'
+            ) from None
+        if ep in labels:
+            raise ValueError(f"{path}: episode {ep} is labelled twice (key {key!r}); keep one key per episode.")
         if not isinstance(value, bool):
             raise ValueError(f"{path}: label of episode {key} is {value!r}; labels must be true or false.")
-        labels[int(key)] = value
+        labels[ep] = value
     unknown = sorted(set(labels) - set(episodes))
     if unknown:
         raise ValueError(
@@ -71,13 +80,46 @@ def labels_from_json(path: Path, episodes: list[int]) -> dict[int, bool]:
     return labels
 
 
-def labels_from_column(column: str, episode_index: np.ndarray, flags: np.ndarray) -> dict[int, bool]:
+def labels_from_column(
+    column: str, episode_index: np.ndarray, flags: np.ndarray, frame_index: np.ndarray | None = None
+) -> dict[int, bool]:
+    """Per-episode success from a per-frame flag column: an episode succeeded if any frame is true.
+
+    An episode whose frames are all NaN gets no label (reported as missing by the caller). A NaN
+    among values, or a value other than 0/1/true/false, is an error naming the episode: counting
+    it as False would silently turn a success into a failure.
+    """
+    flags = np.asarray(flags)
+    if flags.dtype.kind not in "biuf":
+        raise ValueError(
+            f"Success column {column!r} holds {flags.dtype} values, not per-frame flags. Use a bool or 0/1 "
+            "column (--success_column=NAME), or give per-episode labels with --success_labels=FILE.json."
+        )
+    episode_index = np.asarray(episode_index).reshape(-1)
     labels: dict[int, bool] = {}
     for ep in np.unique(episode_index):
-        values = flags[episode_index == ep].astype(np.float64).reshape(-1)
-        if np.isnan(values).all():
+        rows = episode_index == ep
+        values = flags[rows].astype(np.float64).reshape(-1)
+        nan = np.isnan(values)
+        if nan.all():
             continue
-        labels[int(ep)] = bool(np.nan_to_num(values).any())
+        if nan.any():
+            frames = np.asarray(frame_index).reshape(-1)[rows] if frame_index is not None else np.arange(rows.sum())
+            if len(frames) != len(values):  # a multi-element flag per frame: report element positions
+                frames = np.arange(len(values))
+            raise ValueError(
+                f"Episode {int(ep)}: success column {column!r} is NaN at {int(nan.sum())} of its {len(values)} "
+                f"frames (frames {frames[nan][:10].tolist()}). Fill in those frames, or label the episode in a "
+                "--success_labels=FILE.json file."
+            )
+        bad = sorted(set(values[(values != 0.0) & (values != 1.0)].tolist()))
+        if bad:
+            raise ValueError(
+                f"Episode {int(ep)}: success column {column!r} holds {bad[:5]}, which are not success flags "
+                "(0/1, true/false). Pick a boolean-like column with --success_column, or give per-episode "
+                "labels with --success_labels=FILE.json."
+            )
+        labels[int(ep)] = bool(values.any())
     return labels
 
 
@@ -95,9 +137,16 @@ def resolve_success_labels(cfg: LabelReturnsConfig, features: dict, hf_dataset, 
             )
         if column not in features:
             raise ValueError(f"--success_column={column} is not a feature of the dataset ({sorted(features)}).")
-        flags = np.asarray(hf_dataset.with_format("numpy")[column], dtype=np.float64)
-        ep_index = np.asarray(hf_dataset.with_format("numpy")["episode_index"]).reshape(-1)
-        labels, source = labels_from_column(column, ep_index, flags), f"column:{column}"
+        dtype = features[column].get("dtype")
+        if dtype not in ("bool", "int8", "int16", "int32", "int64", "uint8", "float16", "float32", "float64"):
+            raise ValueError(
+                f"Success column {column!r} has dtype {dtype!r}; success must be a per-frame bool or 0/1 column. "
+                "Pick another with --success_column=NAME, or give per-episode labels with --success_labels=FILE.json."
+            )
+        cols = hf_dataset.with_format("numpy")
+        flags = np.asarray(cols[column])
+        ep_index, frame_index = np.asarray(cols["episode_index"]).reshape(-1), np.asarray(cols["frame_index"]).reshape(-1)
+        labels, source = labels_from_column(column, ep_index, flags, frame_index), f"column:{column}"
     missing = sorted(set(episodes) - set(labels))
     if missing:
         raise ValueError(
@@ -112,6 +161,8 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    # Bad γ, C_fail or normalization is refused before anything is read or written.
+    check_return_settings(cfg.gamma, cfg.c_fail, cfg.normalization)
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
     check_output_dir(cfg.output_dir, [meta.root])
     if meta.total_episodes == 0:
@@ -122,7 +173,6 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
             f"Dataset already has the columns {present}: it is labelled. Train on it directly, or label "
             "the original dataset again."
         )
-    ReturnDefinition(gamma=cfg.gamma, normalization=cfg.normalization)  # validates the settings early
 
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=meta.root, revision=cfg.dataset.revision)
     ep_meta = dataset.meta.episodes

@@ -1,21 +1,28 @@
 """`lerobot-wcm eval-critic`: how good is a critic? Values over whole episodes, metrics, plots.
 
     lerobot-wcm eval-critic --critic=PATH_OR_HUB_ID --dataset.repo_id=user/data_returns \
-        [--dataset.root=PATH] [--episodes=[0,5,7]] [--videos=2] --output_dir=PATH
+        [--dataset.root=PATH] [--episodes=[0,5,7]] [--videos=2] --output_dir=PATH [--overwrite=true]
 
 Writes summary.json (mse, mae, pearson, spearman, auroc_25/50/75/last, auroc_by_kind,
-monotonicity, td_error), value_curves.png, kind_summary.png and, with --videos=N, MP4s that draw
-the value curve under the camera frames.
+monotonicity, td_error), value_curves.png, kind_summary.png and, with --videos=N, MP4s (at the
+dataset's fps) that draw the value curve under the camera frames. The dataset must be labelled with
+the critic's return definition (meta/wcm_returns.json), or MSE and TD error would compare two
+scales. The output is written atomically; an existing output dir is refused unless
+--overwrite=true, which replaces an earlier eval-critic output only once the new one is complete.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
+import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_wcm.data.dataset_io import DatasetSource
+from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +39,8 @@ class EvalCriticConfig:
     videos: int = 0
     batch_size: int = 128
     device: str | None = None
+    # Replace an existing output dir (an earlier eval-critic output); without it, one is refused.
+    overwrite: bool = False
 
 
 def pick_video_episodes(episodes, n: int) -> list[int]:
@@ -43,20 +52,95 @@ def pick_video_episodes(episodes, n: int) -> list[int]:
     return chosen[:n]
 
 
+def check_episodes(episodes: list[int] | None, total_episodes: int) -> None:
+    """Refuse an empty --episodes list, repeated episodes, or episodes the dataset does not have."""
+    if episodes is None:
+        return
+    if not episodes:
+        raise ValueError("--episodes is empty; list the episodes to evaluate, or leave it out to evaluate all.")
+    repeated = sorted({e for e in episodes if episodes.count(e) > 1})
+    if repeated:
+        raise ValueError(f"--episodes lists episodes {repeated} more than once; list each episode once.")
+    unknown = sorted(e for e in episodes if not 0 <= e < total_episodes)
+    if unknown:
+        raise ValueError(
+            f"--episodes names episodes {unknown[:10]} that the dataset does not have (it has episodes "
+            f"0..{total_episodes - 1}). Fix --episodes."
+        )
+
+
+def check_output(output_dir: Path, inputs: list[Path], overwrite: bool) -> Path:
+    """Refuse an existing output dir (unless overwrite) or one that overlaps the dataset; return it resolved."""
+    out = Path(output_dir).expanduser().resolve()
+    for src in inputs:
+        src = Path(src).expanduser().resolve()
+        if out.is_relative_to(src) or src.is_relative_to(out):
+            raise ValueError(f"Output directory {out} overlaps the dataset at {src}. Write the evaluation outside it.")
+    if out.exists():
+        if not overwrite:
+            raise FileExistsError(
+                f"Output directory {out} already exists. Choose a new --output_dir, or pass --overwrite=true "
+                "to replace it."
+            )
+        # --overwrite deletes the old dir: only ever an earlier evaluation (or an empty dir).
+        if not out.is_dir() or (any(out.iterdir()) and not (out / "summary.json").is_file()):
+            raise FileExistsError(
+                f"{out} is not an earlier eval-critic output (it has no summary.json), so --overwrite=true does "
+                "not replace it. Choose another --output_dir."
+            )
+    return out
+
+
+def write_output(out: Path, inputs: list[Path], write: Callable[[Path], None]) -> None:
+    """Run `write(dir)` into a staging dir that becomes `out` only when complete.
+
+    An existing `out` (allowed by `check_output` with --overwrite) is moved away only after the new
+    output is complete, then deleted; a crash before that leaves the old output as it was.
+    """
+    if not out.exists():
+        with atomic_output_dir(out, inputs) as work:
+            write(work)
+        return
+    tag = uuid.uuid4().hex[:8]
+    new, old = out.parent / f".{out.name}.new-{tag}", out.parent / f".{out.name}.old-{tag}"
+    with atomic_output_dir(new, inputs) as work:
+        write(work)
+    try:
+        os.replace(out, old)
+        os.replace(new, out)
+    except OSError:
+        if old.exists() and not out.exists():
+            os.replace(old, out)
+        shutil.rmtree(new, ignore_errors=True)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def evaluate_critic(cfg: EvalCriticConfig) -> dict:
     """Compute, write and return the summary; the plots go next to it."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.data.returns import check_same_definition, read_return_definition
+    from lerobot_wcm.evaluation import plots
     from lerobot_wcm.evaluation.metrics import critic_metrics, to_jsonable
-    from lerobot_wcm.evaluation.plots import plot_kind_summary, plot_value_curves, write_value_video
     from lerobot_wcm.evaluation.values import check_dataset_fits_critic, episode_frames, episode_values
 
-    critic, pre = load_critic(cfg.critic, device=cfg.device)
     src = cfg.dataset
     meta = LeRobotDatasetMetadata(src.repo_id, root=src.root, revision=src.revision)
+    # Cheap checks first, so a bad flag fails before the critic runs over every episode.
+    out = check_output(cfg.output_dir, [meta.root], cfg.overwrite)
+    check_episodes(cfg.episodes, meta.total_episodes)
+    critic, pre = load_critic(cfg.critic, device=cfg.device)
     check_dataset_fits_critic(critic, meta.features)
+    # V is in the critic's normalised return space, `return` in the dataset's: MSE/TD need one.
+    check_same_definition(
+        read_return_definition(meta.root),
+        critic.config.return_definition,
+        dataset=f"dataset {src.repo_id} at {meta.root}",
+        critic=f"critic {cfg.critic}",
+    )
     dataset = LeRobotDataset(
         src.repo_id,
         root=src.root,
@@ -64,21 +148,25 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
         episodes=cfg.episodes,
     )
     episodes = episode_values(critic, pre, dataset, batch_size=cfg.batch_size)
-    gamma = critic.config.return_definition.gamma if critic.config.return_definition else 1.0
-    summary = to_jsonable(critic_metrics(episodes, gamma=gamma))
-    out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot_value_curves(episodes, out / "value_curves.png")
-    plot_kind_summary(episodes, out / "kind_summary.png")
-    if cfg.videos and critic.config.camera_keys:
-        camera = critic.config.camera_keys[0]
-        by_index = {e.episode_index: e for e in episodes}
-        for idx in pick_video_episodes(episodes, cfg.videos):
-            ep = by_index[idx]
-            title = f"episode {idx} | {ep.kind or ''} | success={ep.success}"
-            frames = episode_frames(dataset, idx, camera)
-            write_value_video(frames, ep.values, ep.returns, out / "videos" / f"episode_{idx:04d}.mp4", title=title)
+    summary = to_jsonable(critic_metrics(episodes, gamma=critic.config.return_definition.gamma))
+
+    def write(work: Path) -> None:
+        work.mkdir(parents=True)
+        (work / "summary.json").write_text(json.dumps(summary, indent=2))
+        plots.plot_value_curves(episodes, work / "value_curves.png")
+        plots.plot_kind_summary(episodes, work / "kind_summary.png")
+        if cfg.videos and critic.config.camera_keys:
+            camera = critic.config.camera_keys[0]
+            by_index = {e.episode_index: e for e in episodes}
+            for idx in pick_video_episodes(episodes, cfg.videos):
+                ep = by_index[idx]
+                title = f"episode {idx} | {ep.kind or ''} | success={ep.success}"
+                frames = episode_frames(dataset, idx, camera)
+                path = work / "videos" / f"episode_{idx:04d}.mp4"
+                # At the dataset's own frame rate, so the video plays in real time.
+                plots.write_value_video(frames, ep.values, ep.returns, path, fps=int(meta.fps), title=title)
+
+    write_output(out, [meta.root], write)
     logger.info("Critic evaluation written to %s", out)
     return summary
 
