@@ -7,9 +7,12 @@
 Every critic is the same model under other lerobot-train flags (lerobot_wcm.experiment.ABLATIONS
 plus the sweeps below), trained with the same data, steps, batch and seed, and evaluated with
 `lerobot-wcm eval-critic` on held-out episodes. Each seed draws its own train/val split by reset
-id (a stall stays with its paired success) and seeds its own training. The table gives mean ± std
-over seeds of the mid-episode matched-step AUROC (auroc_50), of its stall-vs-success part, and of
-the Spearman correlation with the return; --plot draws the AUROCs per critic and along each sweep.
+id (a stall stays with its paired success) and seeds its own training. The table gives mean ±
+sample std (ddof=1) over seeds of the mid-episode matched-step AUROC (auroc_50), of its
+stall-vs-success part, and of the Spearman correlation with the return; --plot draws the AUROCs
+per critic and along each sweep. --json also stores, for these and for auroc_25/75/last, the
+near-success and random AUROCs, MSE and TD error: every seed's value, and per metric the number
+of seeds that have it (`seeds`; a metric is None for a seed whose split lacks that kind).
 
 Runs are resumable: a (critic, seed) whose summary.json exists under --out_dir is not trained
 again, and the generated data is reused when its generation settings match.
@@ -48,33 +51,51 @@ CRITICS: dict[str, list[str]] = {
 SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0.4": "wcm", "wcm_lambda0": "history_lambda0"}
 MAIN = ("single_frame", "frame_stack", "history_lambda0", "wcm")
 METRICS = ("auroc_50", "auroc_stall", "spearman")
+# Also stored per seed in --json (the README quotes them from the same runs), not in the table.
+EXTRA_METRICS = ("auroc_25", "auroc_75", "auroc_last", "auroc_near_success", "auroc_random", "mse", "td_error")
+KIND_METRICS = {"auroc_stall": "stall", "auroc_near_success": "near_success", "auroc_random": "random"}
 
 
-def scores(summary: dict) -> dict[str, float]:
-    return {
-        "auroc_50": summary["auroc_50"],
-        "auroc_stall": summary["auroc_by_kind"].get("stall"),
-        "spearman": summary["spearman"],
-    }
+def scores(summary: dict) -> dict[str, float | None]:
+    out = {m: summary[m] for m in (*METRICS, *EXTRA_METRICS) if m not in KIND_METRICS}
+    out |= {m: summary["auroc_by_kind"].get(kind) for m, kind in KIND_METRICS.items()}
+    return {m: out[m] for m in (*METRICS, *EXTRA_METRICS)}
 
 
-def aggregate(per_seed: list[dict[str, float]]) -> dict[str, dict]:
-    out = {}
-    for m in METRICS:
-        vals = np.array([s[m] for s in per_seed if s[m] is not None], dtype=float)
-        out[m] = {"mean": float(vals.mean()) if len(vals) else None, "std": float(vals.std()) if len(vals) else None}
-    out["seeds"] = len(per_seed)
+def aggregate(per_seed: dict[int, dict[str, float | None]]) -> dict[str, dict]:
+    """Per metric: the value of every seed (None where the metric is undefined, e.g. a split
+    without stall episodes), `seeds` = how many seeds have it, their mean and sample std (ddof=1;
+    None with fewer than 2)."""
+    out: dict = {}
+    for m in (*METRICS, *EXTRA_METRICS):
+        by_seed = {seed: s.get(m) for seed, s in per_seed.items()}
+        vals = np.array([v for v in by_seed.values() if v is not None], dtype=float)
+        out[m] = {
+            "mean": float(vals.mean()) if len(vals) else None,
+            "std": float(vals.std(ddof=1)) if len(vals) > 1 else None,
+            "seeds": len(vals),
+            "per_seed": {str(seed): v for seed, v in by_seed.items()},
+        }
+    out["seed_ids"] = list(per_seed)
     return out
 
 
 def format_table(results: dict[str, dict]) -> str:
-    header = f"{'critic':<18}" + "".join(f"{m:>18}" for m in METRICS) + f"{'seeds':>7}"
+    """mean ± sample std over the seeds that have the metric; (n=k) where that is fewer than were run."""
+    header = f"{'critic':<18}" + "".join(f"{m:>24}" for m in METRICS) + f"{'seeds':>7}"
     rows = [header, "-" * len(header)]
     for name, r in results.items():
-        cells = "".join(
-            f"{r[m]['mean']:>10.3f} ± {r[m]['std']:.3f}" if r[m]["mean"] is not None else f"{'n/a':>18}" for m in METRICS
-        )
-        rows.append(f"{name:<18}{cells}{r['seeds']:>7}")
+        cells = []
+        for m in METRICS:
+            stat = r[m]
+            if stat["mean"] is None:
+                cells.append(f"{'n/a':>24}")
+                continue
+            std = f"{stat['std']:.3f}" if stat["std"] is not None else "n/a"
+            short = f" (n={stat['seeds']})" if stat["seeds"] < len(r["seed_ids"]) else ""
+            cell = f"{stat['mean']:.3f} ± {std}{short}"
+            cells.append(f"{cell:>24}")
+        rows.append(f"{name:<18}{''.join(cells)}{len(r['seed_ids']):>7}")
     return "\n".join(rows)
 
 
@@ -93,7 +114,7 @@ def panels(names: list[str]) -> dict[str, list[tuple[float, str]]]:
 
 
 def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
-    """auroc_50 and its stall-vs-success part, mean ± std over seeds: one panel per sweep, one for the rest."""
+    """auroc_50 and its stall-vs-success part, mean ± sample std over seeds: one panel per sweep, one for the rest."""
     plt = pyplot()
     groups = panels(list(results))
     width = max(6.0, 4.2 * len(groups))
@@ -112,7 +133,7 @@ def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
             ax.set_xticks(x, [name for _, name in points], rotation=25, ha="right", fontsize=8)
         ax.set_xlabel(label)
         ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("held-out AUROC, mean ± std over seeds")
+    axes[0, 0].set_ylabel("held-out AUROC, mean ± sample std over seeds")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(textwrap.fill(title, int(width * 14)), fontsize=9)  # about 14 characters per inch at 9 pt
     fig.tight_layout()
@@ -150,7 +171,7 @@ def main() -> None:
     data, repo_id = make_metaworld_data(out / "data", args.tasks, episodes, args.image_size, "local/wcm_quality")
     splits = {seed: split_by_reset(data, val_fraction=0.2, seed=seed) for seed in seeds}
     budget = f"steps{steps}_bs{args.batch_size}" + "".join(f"_{f.removeprefix('--reward_model.')}" for f in args.train_flags)
-    per_seed: dict[str, list[dict]] = {}
+    per_seed: dict[str, dict[int, dict]] = {}
     # Critic-major order: an interrupted run already holds every seed of the first critics.
     for name in critics:
         trained_as = SAME_AS.get(name, name)
@@ -163,12 +184,12 @@ def main() -> None:
                 train_critic(data, repo_id, train_eps, CRITICS[trained_as] + args.train_flags, run_dir / "train", steps,
                              seed, args.batch_size, log=run_dir / "train.log")
                 eval_critic(run_dir / "train", data, repo_id, val_eps, run_dir / "eval", log=run_dir / "eval.log")
-            per_seed.setdefault(name, []).append(scores(json.loads(summary_file.read_text())))
+            per_seed.setdefault(name, {})[seed] = scores(json.loads(summary_file.read_text()))
 
     results = {name: aggregate(per_seed[name]) for name in critics}
     setting = (f"{len(args.tasks)} tasks x {episodes} episodes/kind, {steps} steps x {args.batch_size} chunks "
                f"{' '.join(args.train_flags)}, seeds {seeds}")
-    print(f"\nHeld-out critic quality, {setting}, mean ± std over seeds:\n{format_table(results)}")
+    print(f"\nHeld-out critic quality, {setting}, mean ± sample std over seeds:\n{format_table(results)}")
     if args.plot:
         print(f"Plot written to {plot_results(results, args.plot, setting)}")
     finish(results, args.json, start)

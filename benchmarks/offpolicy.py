@@ -15,9 +15,10 @@ random-motion and stall failures), so plain behaviour cloning imitates failures 
 4. each policy runs the same `--rollouts` episodes per task in simulation, from reset states that
    the buffer does not hold (lerobot_wcm.rl.rollouts.evaluate_policy); the success rate is reported.
 
-It prints mean ± std of the success rate over seeds; `--json` writes
-{method: {"success_mean", "success_std", "per_seed"}}. Runs are resumable (finished steps are kept
-under --out_dir).
+It prints mean ± sample std (ddof=1) of the success rate over seeds; `--json` writes
+{method: {"success_mean", "success_std", "seeds", "per_seed"}} (`success_std` is None for a single
+seed; `per_seed` maps each seed to its rate) and writes it atomically. Runs are resumable
+(finished steps are kept under --out_dir).
 """
 
 from __future__ import annotations
@@ -29,7 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.experiment import ABLATIONS, bin_path, finish, make_metaworld_data, run, train_critic
+from lerobot_wcm.experiment import (
+    ABLATIONS,
+    bin_path,
+    finish,
+    make_metaworld_data,
+    run,
+    train_critic,
+    write_json_atomic,
+)
 
 METHODS = ("bc", "single_frame", "wcm")
 # A CPU-sized ACT: 32 px frames, a small transformer, 10-step chunks (half a second at 20 fps), and
@@ -65,6 +74,17 @@ def train_policy(data: Path, repo_id: str, out: Path, steps: int, seed: int, bat
     return policy
 
 
+def summarize(per_seed: dict[int, float]) -> dict:
+    """Mean and sample std (ddof=1; None for one seed) of the success rates, with every seed's value."""
+    v = np.array(list(per_seed.values()), dtype=float)
+    return {
+        "success_mean": float(v.mean()),
+        "success_std": float(v.std(ddof=1)) if len(v) > 1 else None,
+        "seeds": len(v),
+        "per_seed": {str(seed): rate for seed, rate in per_seed.items()},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke run of every step (numbers are meaningless)")
@@ -90,7 +110,7 @@ def main() -> None:
     data, repo_id = make_metaworld_data(out / "data", args.tasks, cfg["episodes_per_kind"], args.image_size, "local/offpolicy")
     budget = f"critic{cfg['critic_steps']}_policy{cfg['policy_steps']}_bs{args.batch_size}_beta{args.awr_beta}"
     awr = ["--sample_weighting.type=awr", f"--sample_weighting.extra_params={{beta: {args.awr_beta}, w_max: 20.0}}"]
-    success: dict[str, list[float]] = {m: [] for m in METHODS}
+    success: dict[str, dict[int, float]] = {m: {} for m in METHODS}
     for seed in cfg["seeds"]:
         run_dir = out / budget / f"seed{seed}"
         inputs = {"bc": (data, repo_id, [])}
@@ -108,15 +128,17 @@ def main() -> None:
                 policy = train_policy(root, rid, run_dir / f"policy_{method}", cfg["policy_steps"], seed, args.batch_size,
                                       extra, run_dir / f"policy_{method}.log")
                 result = evaluate_policy(policy, args.tasks, cfg["rollouts"], seed=1000 + seed, image_size=args.image_size)
-                result_file.write_text(json.dumps(result, indent=1))
-            success[method].append(json.loads(result_file.read_text())["success_rate"])
-            print(f"seed {seed} {method:<13} success {success[method][-1]:.3f}", flush=True)
+                write_json_atomic(result_file, result)  # its presence marks the step done: never half-written
+            success[method][seed] = json.loads(result_file.read_text())["success_rate"]
+            print(f"seed {seed} {method:<13} success {success[method][seed]:.3f}", flush=True)
 
-    results = {m: {"success_mean": float(np.mean(v)), "success_std": float(np.std(v)), "per_seed": v} for m, v in success.items()}
-    print(f"\nSuccess rate over {cfg['rollouts']} rollouts per task ({', '.join(args.tasks)}), mean ± std over seeds "
+    results = {m: summarize(v) for m, v in success.items()}
+    print(f"\nSuccess rate over {cfg['rollouts']} rollouts per task ({', '.join(args.tasks)}), mean ± sample std over seeds "
           f"{cfg['seeds']}; ACT trained {cfg['policy_steps']} steps, critics {cfg['critic_steps']} steps:")
     for m, r in results.items():
-        print(f"  {m:<13} {r['success_mean']:.3f} ± {r['success_std']:.3f}   per seed {r['per_seed']}")
+        std = f"{r['success_std']:.3f}" if r["success_std"] is not None else "n/a"
+        per_seed = [round(v, 3) for v in r["per_seed"].values()]
+        print(f"  {m:<13} {r['success_mean']:.3f} ± {std}   per seed {per_seed}")
     finish(results, args.json, start)
 
 

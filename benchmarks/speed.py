@@ -19,7 +19,6 @@ speed does not depend on the weights' values) once on the images and once on the
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import tempfile
 import time
@@ -210,8 +209,9 @@ def main() -> None:
         naive = raw[f"latency_naive_b{n_envs}"]["s_per_step"] / raw[f"latency_streaming_b{n_envs}"]["s_per_step"]
         print(f"  batch {n_envs:>2}: streaming / single-frame {ratio:.2f}x (goal <= 1.3x); naive / streaming {naive:.2f}x")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**ratios, "raw": raw}, indent=2))
+        from lerobot_wcm.experiment import write_json_atomic
+
+        write_json_atomic(args.json, {**ratios, "raw": raw})
         print(f"\nWritten to {args.json}")
 
 

@@ -4,11 +4,13 @@ eval-critic`), as a user would: the shared runner of `lerobot-wcm demo` and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -81,6 +83,17 @@ def make_metaworld_data(data_dir: Path, tasks: list[str], episodes_per_kind: int
 
 def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
     """Train/val episode indices; episodes that share a reset id land in the same split."""
+    reset_of = episode_reset_ids(root)
+    resets = np.unique(list(reset_of.values()))
+    rng = np.random.default_rng(seed)
+    val_resets = set(rng.choice(resets, size=max(1, round(val_fraction * len(resets))), replace=False).tolist())
+    val = sorted(e for e, r in reset_of.items() if r in val_resets)
+    train = sorted(set(reset_of) - set(val))
+    return train, val
+
+
+def episode_reset_ids(root: Path) -> dict[int, int]:
+    """Episode index -> reset id of a generated dataset (a stall shares its success's reset id)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.constants import RESET_ID_KEY
@@ -88,12 +101,7 @@ def split_by_reset(root: Path, val_fraction: float, seed: int) -> tuple[list[int
     cols = LeRobotDataset("split", root=root).hf_dataset.with_format("numpy")
     ep = np.asarray(cols["episode_index"]).reshape(-1)
     reset = np.asarray(cols[RESET_ID_KEY]).reshape(-1)
-    resets = np.unique(reset)
-    rng = np.random.default_rng(seed)
-    val_resets = set(rng.choice(resets, size=max(1, round(val_fraction * len(resets))), replace=False).tolist())
-    val = sorted({int(e) for e, r in zip(ep, reset, strict=True) if r in val_resets})
-    train = sorted(set(map(int, np.unique(ep))) - set(val))
-    return train, val
+    return {int(e): int(r) for e, r in zip(ep, reset, strict=True)}
 
 
 def _episodes_flag(episodes: list[int]) -> str:
@@ -157,10 +165,49 @@ def eval_critic(
     return json.loads((Path(output_dir) / "summary.json").read_text())
 
 
+def critic_values(critic: Path, dataset: Path, repo_id: str, episodes: list[int]) -> tuple[list, float]:
+    """In-process: the critic's values on `episodes` (as eval-critic computes them) and its gamma.
+    One intra-op thread, as `run` gives the commands (several times faster on 2 busy cores)."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.evaluation.values import episode_values
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, pre = load_critic(critic, device="cpu")
+        data = LeRobotDataset(repo_id, root=dataset, episodes=episodes)
+        gamma = model.config.return_definition.gamma if model.config.return_definition else 1.0
+        return episode_values(model, pre, data), gamma
+    finally:
+        torch.set_num_threads(threads)
+
+
 def finish(results: dict, json_path: Path | None, start: float) -> None:
     """End of a benchmark: report the elapsed time and write the results to `json_path`, if given."""
     print(f"\nDone in {time.perf_counter() - start:.0f} s.")
     if json_path:
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(results, indent=2))
+        write_json_atomic(json_path, results)
         print(f"Written to {json_path}")
+
+
+def write_json_atomic(path: Path, obj) -> Path:
+    """Write `obj` as JSON to `path` atomically: a temp file in the same folder, then `os.replace`,
+    so a crash never leaves a truncated file (nor a half-written one that a resumable run trusts)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, 0o644)  # mkstemp makes it owner-only; a results file is meant to be read
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(obj, indent=2))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path

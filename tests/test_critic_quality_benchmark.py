@@ -1,8 +1,11 @@
-"""benchmarks/critic_quality.py: sweep aliases are honest, and its plot groups the sweeps."""
+"""The benchmark scripts: sweep aliases are honest, the plot groups the sweeps, and the JSONs hold
+per-seed values and sample stds, written atomically."""
 
 import importlib.util
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "critic_quality.py"
@@ -52,3 +55,73 @@ def test_plot_results_writes_a_png_with_missing_stall_scores(bench, tmp_path):
     }
     path = bench.plot_results(results, tmp_path / "sub" / "quality.png", "test")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _scores(**kw):
+    base = {"auroc_50": 0.8, "auroc_stall": 0.7, "spearman": 0.3, "auroc_25": 0.6, "auroc_75": 0.9, "auroc_last": 1.0,
+            "auroc_near_success": 0.85, "auroc_random": 0.95, "mse": 0.2, "td_error": 0.05}
+    return base | kw
+
+
+def test_scores_keep_every_metric_the_readme_quotes(bench):
+    summary = {"auroc_25": 0.6, "auroc_50": 0.8, "auroc_75": 0.9, "auroc_last": 1.0, "spearman": 0.3, "mse": 0.2,
+               "td_error": 0.05, "mae": 0.3, "auroc_by_kind": {"stall": 0.7, "near_success": 0.85}}
+    assert bench.scores(summary) == _scores(auroc_random=None)
+
+
+def test_aggregate_sample_std_per_seed_values_and_counts(bench):
+    per_seed = {0: _scores(auroc_50=0.80, auroc_stall=0.70), 1: _scores(auroc_50=0.84, auroc_stall=None),
+                2: _scores(auroc_50=0.86, auroc_stall=0.74)}
+    out = bench.aggregate(per_seed)
+    assert out["seed_ids"] == [0, 1, 2]
+    a50 = out["auroc_50"]
+    assert a50["mean"] == pytest.approx(0.8333333) and a50["seeds"] == 3
+    assert a50["std"] == pytest.approx(np.std([0.80, 0.84, 0.86], ddof=1))
+    assert a50["per_seed"] == {"0": 0.80, "1": 0.84, "2": 0.86}
+    stall = out["auroc_stall"]  # seed 1's split had no stall: it is left out, and counted out
+    assert stall["seeds"] == 2 and stall["per_seed"]["1"] is None
+    assert stall["mean"] == pytest.approx(0.72) and stall["std"] == pytest.approx(np.std([0.70, 0.74], ddof=1))
+    assert set(out) == {*bench.METRICS, *bench.EXTRA_METRICS, "seed_ids"}
+    one = bench.aggregate({0: _scores()})
+    assert one["mse"]["std"] is None and one["mse"]["seeds"] == 1  # no sample std from one seed
+    table = bench.format_table({"wcm": out})
+    assert "0.720 ± 0.028 (n=2)" in table and "0.833 ± 0.031" in table
+    assert "n/a" in bench.format_table({"wcm": one})
+
+
+def test_offpolicy_summary_uses_the_sample_std():
+    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
+    offpolicy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(offpolicy)
+    r = offpolicy.summarize({0: 0.8333333333333334, 1: 0.23333333333333334})
+    assert r["success_mean"] == pytest.approx(0.5333333) and r["success_std"] == pytest.approx(0.6 / np.sqrt(2))
+    assert r["seeds"] == 2 and r["per_seed"] == {"0": 0.8333333333333334, "1": 0.23333333333333334}
+    assert offpolicy.summarize({0: 0.5})["success_std"] is None
+
+
+def test_write_json_atomic_replaces_whole_files_only(tmp_path):
+    from lerobot_wcm.experiment import write_json_atomic
+
+    path = tmp_path / "sub" / "results.json"
+    write_json_atomic(path, {"a": 1})
+    write_json_atomic(path, {"a": 2})
+    assert json.loads(path.read_text()) == {"a": 2}
+    with pytest.raises(TypeError):
+        write_json_atomic(path, {"a": object()})  # fails half-way: the old file stays whole
+    assert json.loads(path.read_text()) == {"a": 2}
+    assert [p.name for p in path.parent.iterdir()] == ["results.json"]  # no temp file left
+    assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_stored_results_carry_sample_stds():
+    # The stored runs predate per-seed values; their population stds were converted exactly.
+    results = SCRIPT.parent / "results"
+    for name in ("critic_quality_main_1600steps.json", "critic_quality_main_400steps.json",
+                 "critic_quality_sigreg_h_1600steps.json"):
+        for critic in json.loads((results / name).read_text()).values():
+            for m in ("auroc_50", "auroc_stall", "spearman"):
+                stat = critic[m]
+                assert stat["seeds"] == 3 and "std_note" in stat
+                assert stat["std"] == pytest.approx(stat["std_population"] * np.sqrt(3 / 2))
+    for r in json.loads((results / "offpolicy.json").read_text()).values():
+        assert r["success_std"] == pytest.approx(np.std(list(r["per_seed"].values()), ddof=1))

@@ -171,15 +171,23 @@ def test_features_and_lerobot_loading(dataset):
 
 
 def test_deterministic_and_independent_of_workers(tmp_path):
-    tiny = dict(episodes_per_kind=1, max_steps=10)
+    # Three groups on two worker processes: a group can finish before an earlier one, and must
+    # still be written in its place, from its own seeds.
+    tiny = dict(episodes_per_kind=3, max_steps=10)
     a = mw.generate(_cfg(tmp_path / "a", **tiny))
-    b = mw.generate(_cfg(tmp_path / "b", num_workers=1, **tiny))
+    b = mw.generate(_cfg(tmp_path / "b", num_workers=2, **tiny))
     c = mw.generate(_cfg(tmp_path / "c", seed=1, **tiny))
 
     def tables(root):
         return [pq.read_table(f) for f in sorted((root / "data").rglob("*.parquet"))]
 
-    assert all(x.equals(y) for x, y in zip(tables(a), tables(b), strict=True))
+    assert tables(a) and all(x.equals(y) for x, y in zip(tables(a), tables(b), strict=True))
+    assert _frames(a)["episode_index"].nunique() == 3 * len(EPISODE_KINDS)
+
+    def resets(root):
+        return json.loads((root / "meta/wcm_generation.json").read_text())["resets"]
+
+    assert resets(a) == resets(b) and len(resets(a)) == 9
     assert not _frames(a)["observation.state"].equals(_frames(c)["observation.state"])
 
 

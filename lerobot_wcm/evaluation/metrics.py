@@ -183,3 +183,74 @@ def to_jsonable(obj: Any) -> Any:
     if isinstance(obj, (float, np.floating)):
         return float(obj) if math.isfinite(obj) else None
     return obj
+
+
+def stall_pair_win_rates(
+    episodes: list[EpisodeValues], reset_ids: dict[int, int], tie_tol: float = 1e-6
+) -> dict[int, float]:
+    """How well a critic tells each stall from the success it was paired with, per reset id.
+
+    A stall starts from the same reset state as a success (same reset id) and follows it until it
+    freezes. For every reset id that holds one successful `success` episode and one `stall`
+    episode, this is the matched-step win rate of the success: over the steps t both episodes
+    reach, the fraction with V_success[t] > V_stall[t], ties (within `tie_tol`) counting 1/2.
+    Before the freeze both see the same frames, so those steps are ties for any critic; 0.5 means
+    no discrimination, 1 means the success is ranked above its stall at every step.
+    `reset_ids` maps episode index -> reset id.
+    """
+    pairs: dict[int, dict[str, EpisodeValues]] = {}
+    for ep in episodes:
+        if ep.kind == "stall" or (ep.kind == "success" and ep.success):
+            pairs.setdefault(int(reset_ids[ep.episode_index]), {})[ep.kind] = ep
+    out = {}
+    for reset_id, pair in sorted(pairs.items()):
+        if len(pair) < 2:
+            continue
+        n = min(len(pair["success"]), len(pair["stall"]))
+        diff = pair["success"].values[:n] - pair["stall"].values[:n]
+        out[reset_id] = float(np.mean(np.where(np.abs(diff) <= tie_tol, 0.5, diff > 0)))
+    return out
+
+
+def bootstrap_mean_ci(
+    x: np.ndarray, n_boot: int = 10_000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """Mean of `x` and its percentile bootstrap CI (resampling the entries of `x`); NaNs when len(x) < 2."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if len(x) < 2:
+        return (float(x.mean()) if len(x) else math.nan), math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), size=(n_boot, len(x)))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(x.mean()), float(lo), float(hi)
+
+
+def stall_gap(
+    episodes_a: list[EpisodeValues],
+    episodes_b: list[EpisodeValues],
+    reset_ids: dict[int, int],
+    n_boot: int = 10_000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Paired stall discrimination of critic a minus critic b on the same episodes, with a bootstrap CI.
+
+    Per held-out stall/success pair (one reset id each), the gap is a's `stall_pair_win_rates`
+    minus b's; the result is the mean gap over pairs and a percentile bootstrap CI that resamples
+    the pairs (the reset groups), so it accounts for which reset states happen to be held out,
+    not for training noise (one training seed). NaN CI with fewer than 2 pairs.
+    """
+    a, b = stall_pair_win_rates(episodes_a, reset_ids), stall_pair_win_rates(episodes_b, reset_ids)
+    common = sorted(a.keys() & b.keys())
+    gaps = np.array([a[r] - b[r] for r in common])
+    gap, lo, hi = bootstrap_mean_ci(gaps, n_boot=n_boot, level=level, seed=seed)
+    return {
+        "gap": gap,
+        "ci_low": lo,
+        "ci_high": hi,
+        "level": level,
+        "n_pairs": len(common),
+        "win_rate_a": _nanmean([a[r] for r in common]),
+        "win_rate_b": _nanmean([b[r] for r in common]),
+        "per_pair": {r: {"a": a[r], "b": b[r]} for r in common},
+    }
