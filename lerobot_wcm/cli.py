@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-critic": ("lerobot_wcm.evaluation.eval_critic", "value curves, AUROC and videos of a trained critic"),
     "recipe": ("lerobot_wcm.rl.recipe", "run a recipe (recipes/*.toml): critic, advantages, policy updates, rollouts"),
     "collect-rollouts": ("lerobot_wcm.rl.rollouts", "run a LeRobot policy in MetaWorld: success rates and a rollouts dataset"),
+    "push-dataset": ("lerobot_wcm.data.hub", "publish a dataset a lerobot-wcm tool wrote on the Hub, with its card"),
 }
 
 

@@ -13,6 +13,9 @@ EPISODE_SUCCESS_KEY = "episode_success"
 # The return definition and its normalisation constants, stored next to info.json.
 RETURNS_META_FILE = "meta/wcm_returns.json"
 
+# What a generator (`make-dataset`, `collect-rollouts`) wrote: its settings and episode counts.
+GENERATION_META_FILE = "meta/wcm_generation.json"
+
 # Per-frame episode kind (an index into ALL_EPISODE_KINDS) and reset id, written by the generators
 # and by `collect-rollouts`. Episodes that share a reset id start from the same reset state (a stall
 # and its paired success) and must land in the same train/val split.

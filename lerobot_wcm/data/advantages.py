@@ -38,6 +38,7 @@ from lerobot_wcm.constants import (
     VALUE_KEY,
 )
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.data.hub import HubFlags, publish
 from lerobot_wcm.evaluation.plots import pyplot
 
 logger = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ THRESHOLDS = ("per_task", "global")
 
 
 @dataclass
-class LabelAdvantagesConfig:
+class LabelAdvantagesConfig(HubFlags):
     # Critic: a training output dir, a pretrained_model dir, or a Hub repo id.
     critic: str
     # A dataset labelled by `lerobot-wcm label-returns`.
@@ -63,6 +64,8 @@ class LabelAdvantagesConfig:
     threshold: str = "per_task"
     batch_size: int = 128
     device: str | None = None
+    # Revision (branch, tag or commit) of a Hub critic; recorded with the labels.
+    critic_revision: str | None = None
 
 
 def n_step_advantages(values: np.ndarray, rewards: np.ndarray, n_step: float, gamma: float) -> np.ndarray:
@@ -112,7 +115,7 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
     present = [c for c in (VALUE_KEY, ADVANTAGE_KEY, POSITIVE_KEY) if c in meta.features]
     if present:
         raise ValueError(f"Dataset already has the columns {present}; label advantages on the returns-labelled dataset.")
-    critic, pre = load_critic(cfg.critic, device=cfg.device)
+    critic, pre = load_critic(cfg.critic, device=cfg.device, revision=cfg.critic_revision)
     check_dataset_fits_critic(critic, meta.features)
     if REWARD_KEY not in meta.features:
         raise ValueError("The dataset has no `reward` column: label it first with `lerobot-wcm label-returns`.")
@@ -152,6 +155,7 @@ def label_advantages(cfg: LabelAdvantagesConfig) -> Path:
 
     record = {
         "critic": cfg.critic,
+        "critic_revision": cfg.critic_revision,
         "n_step": None if math.isinf(cfg.n_step) else int(cfg.n_step),
         "gamma": gamma,
         "threshold": cfg.threshold,

@@ -7,9 +7,12 @@ half-written output and the input is never touched.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
+import shlex
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -28,6 +31,17 @@ class DatasetSource:
     # Local dataset root; None reads $HF_LEROBOT_HOME/repo_id or downloads from the Hub.
     root: str | None = None
     revision: str | None = None
+
+
+def read_record(root: str | Path, rel: str) -> dict | None:
+    """A JSON record a tool wrote next to a dataset (e.g. meta/wcm_returns.json), or None."""
+    path = Path(root) / rel
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def command_line() -> str:
+    """The command that is running, as a shell line: what a card shows to reproduce a dataset."""
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
 
 
 def check_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Path:
@@ -85,11 +99,10 @@ def write_modified_copy(
 
     `add` maps a column to (values in row order, feature info), as LeRobot's `modify_features`
     takes it. Stats are recomputed, the source's own `meta/wcm_*.json` records travel with the copy,
-    and `records` (path relative to the root -> JSON object) are written next to them.
+    and `records` (path relative to the root -> JSON object) are written next to them, each with
+    the command that made it (for the dataset card).
     `finish(root)` may add files (plots) before the copy appears.
     """
-    import json
-
     from lerobot.datasets.dataset_tools import modify_features, recompute_stats
 
     source = Path(dataset.root)
@@ -99,7 +112,7 @@ def write_modified_copy(
         for extra in sorted((source / "meta").glob("wcm_*.json")):
             shutil.copy2(extra, work / "meta" / extra.name)
         for rel, record in (records or {}).items():
-            (work / rel).write_text(json.dumps(record, indent=2))
+            (work / rel).write_text(json.dumps({**record, "command": command_line()}, indent=2))
         if finish is not None:
             finish(work)
     return Path(output_dir).expanduser().resolve()

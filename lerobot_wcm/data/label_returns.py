@@ -28,6 +28,7 @@ from lerobot_wcm.constants import (
     SUCCESS_CANDIDATES,
 )
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.data.hub import HubFlags, publish
 from lerobot_wcm.data.returns import check_return_settings, compute_returns
 
 logger = logging.getLogger(__name__)
@@ -35,7 +36,7 @@ NEW_COLUMNS = (RETURN_KEY, RETURN_RAW_KEY, REWARD_KEY, EPISODE_SUCCESS_KEY)
 
 
 @dataclass
-class LabelReturnsConfig:
+class LabelReturnsConfig(HubFlags):
     dataset: DatasetSource
     # Where the labelled copy is written (must not exist).
     output_dir: Path
@@ -208,7 +209,9 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
     write_modified_copy(dataset, cfg.output_dir, repo_id, add=features, records={RETURNS_META_FILE: record})
     n_success = sum(success.values())
     logger.info("Labelled %d episodes (%d successes) -> %s", len(episodes), n_success, cfg.output_dir)
-    return Path(cfg.output_dir).resolve()
+    out = Path(cfg.output_dir).resolve()
+    publish(cfg, out, repo_id)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:

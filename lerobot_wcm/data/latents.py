@@ -26,6 +26,7 @@ import numpy as np
 
 from lerobot_wcm.constants import IMAGES_PREFIX, LATENTS_META_FILE, LATENTS_PREFIX
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.data.hub import HubFlags, publish
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ def latent_key(camera_key: str) -> str:
 
 
 @dataclass
-class CacheLatentsConfig:
+class CacheLatentsConfig(HubFlags):
     dataset: DatasetSource
     # Hub id or local path of the frozen vision tower (the critic's vision_pretrained_name).
     vision_pretrained_name: str
@@ -127,7 +128,9 @@ def cache_latents(cfg: CacheLatentsConfig) -> Path:
     remove = None if cfg.keep_images else cameras
     write_modified_copy(dataset, cfg.output_dir, repo_id, add=add, remove=remove, records={LATENTS_META_FILE: record})
     logger.info("Cached %d frames x %d camera(s) -> %s", len(index), len(cameras), cfg.output_dir)
-    return Path(cfg.output_dir).resolve()
+    out = Path(cfg.output_dir).resolve()
+    publish(cfg, out, repo_id)
+    return out
 
 
 def _chw(feature: dict) -> list[int]:

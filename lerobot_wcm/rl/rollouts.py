@@ -49,7 +49,8 @@ from tqdm import tqdm
 from lerobot_wcm.constants import ROLLOUT_KIND, ROLLOUTS_META_FILE
 from lerobot_wcm.data.datagen import metaworld as mw
 from lerobot_wcm.data.datagen.common import Episode, write_dataset
-from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
+from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir, check_output_dir, command_line
+from lerobot_wcm.data.hub import HubFlags, publish
 
 STATE_KEY = "observation.state"
 
@@ -61,7 +62,7 @@ def _generator_default(name: str) -> Any:
 
 
 @dataclass
-class CollectRolloutsConfig:
+class CollectRolloutsConfig(HubFlags):
     # Policy: a lerobot-train output dir, a pretrained_model dir, or a Hub repo id.
     policy: str
     # Where the rollouts dataset is written (must not exist); None only evaluates.
@@ -322,8 +323,8 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
         if cfg.merge_with is not None:
             previous, past = _check_mergeable(cfg)
             check_output_dir(cfg.output_dir, [previous.root])
-    elif cfg.merge_with is not None:
-        raise ValueError("--merge_with needs an --output_dir for the merged dataset.")
+    elif cfg.merge_with is not None or cfg.push_to_hub:
+        raise ValueError("--merge_with and --push_to_hub need an --output_dir for the dataset they write.")
     policy, pre, post = load_policy(cfg.policy, cfg.device)
     check_policy_fits_env(policy.config, cfg.camera, cfg.image_size)
 
@@ -352,7 +353,8 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
             report["first_episode_index"] = previous.total_episodes
             # The reports of the rounds already in the buffer, oldest first.
             report["previous_rounds"] = [*past.pop("previous_rounds", []), past] if past else []
-        (work / ROLLOUTS_META_FILE).write_text(json.dumps(report, indent=2))
+        (work / ROLLOUTS_META_FILE).write_text(json.dumps({**report, "command": command_line()}, indent=2))
+    publish(cfg, cfg.output_dir, cfg.repo_id)
     return report
 
 

@@ -11,10 +11,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, RESET_ID_KEY, SUCCESS_KEY
-from lerobot_wcm.data.dataset_io import atomic_output_dir
-
-GENERATION_META_FILE = "meta/wcm_generation.json"
+from lerobot_wcm.constants import (
+    ALL_EPISODE_KINDS,
+    EPISODE_KIND_KEY,
+    GENERATION_META_FILE,
+    RESET_ID_KEY,
+    SUCCESS_KEY,
+)
+from lerobot_wcm.data.dataset_io import atomic_output_dir, command_line
 
 
 @dataclass
@@ -101,6 +105,6 @@ def write_dataset(
             c["episodes"] += 1
             c["env_successes"] += int(bool(ep.success.any()))
         ds.finalize()
-        meta = {**generation_meta, "counts": counts}
+        meta = {**generation_meta, "counts": counts, "command": command_line()}
         (root / GENERATION_META_FILE).write_text(json.dumps(meta, indent=2, default=str))
     return Path(output_dir).resolve()

@@ -49,6 +49,7 @@ import numpy as np
 
 from lerobot_wcm.constants import EPISODE_KINDS
 from lerobot_wcm.data.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.data.hub import HubFlags, publish
 
 logger = logging.getLogger(__name__)
 
@@ -77,7 +78,7 @@ Actor = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 
 
 @dataclass
-class MetaWorldGenConfig:
+class MetaWorldGenConfig(HubFlags):
     """What to generate. The same config and seed always give the same dataset."""
 
     output_dir: Path
@@ -434,9 +435,11 @@ def generate(cfg: MetaWorldGenConfig) -> Path:
     }
     try:
         with contextlib.closing(_episodes(cfg, image_key(cfg.camera), meta)) as episodes:
-            return write_dataset(cfg.output_dir, cfg.repo_id, fps(cfg), features, episodes, total, meta)
+            out = write_dataset(cfg.output_dir, cfg.repo_id, fps(cfg), features, episodes, total, meta)
     finally:
         _close_envs()
+    publish(cfg, out, cfg.repo_id)
+    return out
 
 
 def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[Episode]:

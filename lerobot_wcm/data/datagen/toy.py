@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_wcm.data.datagen.common import Episode, episode_features, write_dataset
+from lerobot_wcm.data.hub import HubFlags, publish
 
 TASKS = {"reach the red target": (220, 40, 40), "reach the blue target": (40, 80, 220)}
 CAMERA = "observation.images.top"
@@ -23,7 +24,7 @@ STEP = 0.03  # distance moved per step at full speed; a success takes about 15-2
 
 
 @dataclass
-class ToyGenConfig:
+class ToyGenConfig(HubFlags):
     output_dir: Path
     repo_id: str = "local/wcm_toy"
     episodes_per_kind: int = 8
@@ -109,4 +110,6 @@ def generate(cfg: ToyGenConfig) -> Path:
     features = episode_features({CAMERA: (cfg.image_size, cfg.image_size)}, state_dim=2, action_dim=2)
     total = 4 * cfg.episodes_per_kind * len(cfg.tasks)
     meta = {"generator": "toy", "config": {k: str(v) for k, v in vars(cfg).items()}}
-    return write_dataset(cfg.output_dir, cfg.repo_id, cfg.fps, features, _episodes(cfg), total, meta)
+    out = write_dataset(cfg.output_dir, cfg.repo_id, cfg.fps, features, _episodes(cfg), total, meta)
+    publish(cfg, out, cfg.repo_id)
+    return out
