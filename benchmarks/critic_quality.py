@@ -135,7 +135,7 @@ def plot_results(results: dict[str, dict], path: Path, title: str) -> Path:
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("held-out AUROC, mean ± sample std over seeds")
     axes[0, 0].legend(fontsize=8)
-    fig.suptitle(textwrap.fill(title, int(width * 14)), fontsize=9)  # about 14 characters per inch at 9 pt
+    fig.suptitle(textwrap.fill(title, int(width * 11)), fontsize=9)  # about 11 characters per inch at 9 pt, with margins
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
