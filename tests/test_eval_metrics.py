@@ -198,3 +198,14 @@ def test_value_video_roundtrip(tmp_path):
     assert len(decoded) == T
     assert decoded[0].width == 256  # 64 px upscaled x4
     assert decoded[0].height > 256  # camera frame plus the value plot underneath
+
+
+def test_an_unknown_episode_kind_code_is_named():
+    from lerobot_wcm.constants import ALL_EPISODE_KINDS
+    from lerobot_wcm.evaluation.values import episode_kind_name
+
+    assert [episode_kind_name(i, 0) for i in range(len(ALL_EPISODE_KINDS))] == list(ALL_EPISODE_KINDS)
+    with pytest.raises(ValueError, match="Episode 7 has episode_kind=9.*Fix the column"):
+        episode_kind_name(9, 7)
+    with pytest.raises(ValueError, match="episode_kind=-1"):
+        episode_kind_name(-1, 7)

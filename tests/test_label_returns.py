@@ -173,6 +173,25 @@ def test_dataset_with_no_episodes_is_refused(tmp_path):
     assert dir_digest(root) == before
 
 
+def test_an_episode_with_several_tasks_is_refused(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.data.datagen.common import episode_features
+
+    root = tmp_path / "multi"
+    ds = LeRobotDataset.create(repo_id="x", fps=10, features=episode_features({}, 2, 2), root=root, use_videos=False)
+    for task in ("open the drawer", "close the drawer"):
+        zeros = np.zeros(2, np.float32)
+        ds.add_frame({"observation.state": zeros, "action": zeros, "next.success": np.array([True]), "episode_kind": np.array([0]),
+                      "reset_id": np.array([0]), "task": task})
+    ds.save_episode()
+    ds.finalize()
+    before = dir_digest(root)
+    with pytest.raises(ValueError, match=r"Episodes \[0\] have several tasks.*close the drawer.*exactly one"):
+        label_returns(_cfg(root, tmp_path / "out"))
+    assert dir_digest(root) == before and not (tmp_path / "out").exists()
+
+
 def test_failure_midway_leaves_no_output(toy_dataset, tmp_path, monkeypatch):
     import lerobot.datasets.dataset_tools as tools
 

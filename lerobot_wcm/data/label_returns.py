@@ -179,6 +179,14 @@ def label_returns(cfg: LabelReturnsConfig) -> Path:
     ep_meta = dataset.meta.episodes
     episodes = [int(e) for e in ep_meta["episode_index"]]
     lengths = dict(zip(episodes, (int(n) for n in ep_meta["length"]), strict=True))
+    several = {e: list(t) for e, t in zip(episodes, ep_meta["tasks"], strict=True) if len(t) > 1}
+    if several:
+        first = min(several)
+        raise ValueError(
+            f"Episodes {sorted(several)[:10]} have several tasks each (episode {first}: {several[first]}). The "
+            "return constants (C_fail, min/max) are per task, so each episode needs exactly one: split those "
+            "episodes, or give them one task string."
+        )
     tasks = {e: (str(t[0]) if len(t) else "") for e, t in zip(episodes, ep_meta["tasks"], strict=True)}
     success, source = resolve_success_labels(cfg, dataset.meta.features, dataset.hf_dataset, episodes)
 

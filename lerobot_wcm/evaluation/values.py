@@ -19,6 +19,16 @@ if TYPE_CHECKING:
     from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
 
+def episode_kind_name(code: int, episode: int) -> str:
+    """The name of an `episode_kind` code, or a clear error for a code no generator writes."""
+    if not 0 <= code < len(ALL_EPISODE_KINDS):
+        raise ValueError(
+            f"Episode {episode} has {EPISODE_KIND_KEY}={code}, which is none of the codes 0..{len(ALL_EPISODE_KINDS) - 1} "
+            f"({list(ALL_EPISODE_KINDS)}) that lerobot-wcm's generators write. Fix the column, or drop it."
+        )
+    return ALL_EPISODE_KINDS[code]
+
+
 def check_dataset_fits_critic(critic: WCMRewardModel, features: dict) -> None:
     """Refuse a dataset that lacks what the critic reads, holds it in other shapes, or lacks what
     evaluation needs. `features` is LeRobot's `meta.features` (images [H, W, C], state [n])."""
@@ -95,7 +105,7 @@ def episode_values(
                 values=torch.cat(values).numpy(),
                 returns=cols[RETURN_KEY].float().numpy().reshape(-1),
                 success=bool(cols[EPISODE_SUCCESS_KEY].reshape(-1)[0]),
-                kind=ALL_EPISODE_KINDS[int(cols[EPISODE_KIND_KEY].reshape(-1)[0])] if has_kind else None,
+                kind=episode_kind_name(int(cols[EPISODE_KIND_KEY].reshape(-1)[0]), int(ep)) if has_kind else None,
             )
         )
     return out
