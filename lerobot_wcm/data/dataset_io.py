@@ -44,10 +44,10 @@ def command_line() -> str:
     return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
 
 
-def check_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Path:
-    """Refuse an output path that exists or overlaps an input; return it resolved."""
+def check_output_dir(output_dir: Path, inputs: list[Path] = (), overwrite: bool = False) -> Path:
+    """Refuse an output path that exists (unless `overwrite`) or overlaps an input; return it resolved."""
     output_dir = Path(output_dir).expanduser().resolve()
-    if output_dir.exists():
+    if output_dir.exists() and not overwrite:
         raise FileExistsError(
             f"Output directory {output_dir} already exists. Choose a new --output_dir: "
             "tools never overwrite a dataset."
@@ -63,13 +63,16 @@ def check_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Path]:
+def atomic_output_dir(output_dir: Path, inputs: list[Path] = (), overwrite: bool = False) -> Iterator[Path]:
     """Yield a fresh temporary directory that becomes `output_dir` only if the block succeeds.
 
     The temporary directory is a sibling of `output_dir` (same filesystem), so the final
-    `os.replace` is atomic. On any error it is removed and `output_dir` never appears.
+    `os.replace` is atomic. On any error it is removed and `output_dir` never appears. With
+    `overwrite`, an existing `output_dir` is replaced only once the new one is complete: it is
+    moved into the staging folder, the new one takes its place, and the staging folder is deleted
+    (a failure before that leaves the old output as it was).
     """
-    output_dir = check_output_dir(output_dir, inputs)
+    output_dir = check_output_dir(output_dir, inputs, overwrite)
     output_dir.parent.mkdir(parents=True, exist_ok=True)
     prefix = f".{output_dir.name}{STAGING_INFIX}"
     # A killed process (SIGKILL, power loss) cannot clean up; say so rather than delete what
@@ -81,6 +84,8 @@ def atomic_output_dir(output_dir: Path, inputs: list[Path] = ()) -> Iterator[Pat
     work = staging / output_dir.name
     try:
         yield work
+        if output_dir.exists():  # only with overwrite (checked above)
+            os.replace(output_dir, staging / ".replaced")
         os.replace(work, output_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

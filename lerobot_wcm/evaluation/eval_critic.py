@@ -15,14 +15,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import uuid
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir
+from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir, check_output_dir
 
 logger = logging.getLogger(__name__)
 
@@ -69,51 +65,21 @@ def check_episodes(episodes: list[int] | None, total_episodes: int) -> None:
         )
 
 
-def check_output(output_dir: Path, inputs: list[Path], overwrite: bool) -> Path:
-    """Refuse an existing output dir (unless overwrite) or one that overlaps the dataset; return it resolved."""
+def check_replaceable(output_dir: Path, overwrite: bool) -> None:
+    """An existing output needs --overwrite, which deletes the old dir: so it may only ever be an
+    earlier evaluation (or an empty dir)."""
     out = Path(output_dir).expanduser().resolve()
-    for src in inputs:
-        src = Path(src).expanduser().resolve()
-        if out.is_relative_to(src) or src.is_relative_to(out):
-            raise ValueError(f"Output directory {out} overlaps the dataset at {src}. Write the evaluation outside it.")
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(
-                f"Output directory {out} already exists. Choose a new --output_dir, or pass --overwrite=true "
-                "to replace it."
-            )
-        # --overwrite deletes the old dir: only ever an earlier evaluation (or an empty dir).
-        if not out.is_dir() or (any(out.iterdir()) and not (out / "summary.json").is_file()):
-            raise FileExistsError(
-                f"{out} is not an earlier eval-critic output (it has no summary.json), so --overwrite=true does "
-                "not replace it. Choose another --output_dir."
-            )
-    return out
-
-
-def write_output(out: Path, inputs: list[Path], write: Callable[[Path], None]) -> None:
-    """Run `write(dir)` into a staging dir that becomes `out` only when complete.
-
-    An existing `out` (allowed by `check_output` with --overwrite) is moved away only after the new
-    output is complete, then deleted; a crash before that leaves the old output as it was.
-    """
     if not out.exists():
-        with atomic_output_dir(out, inputs) as work:
-            write(work)
         return
-    tag = uuid.uuid4().hex[:8]
-    new, old = out.parent / f".{out.name}.new-{tag}", out.parent / f".{out.name}.old-{tag}"
-    with atomic_output_dir(new, inputs) as work:
-        write(work)
-    try:
-        os.replace(out, old)
-        os.replace(new, out)
-    except OSError:
-        if old.exists() and not out.exists():
-            os.replace(old, out)
-        shutil.rmtree(new, ignore_errors=True)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
+    if not overwrite:
+        raise FileExistsError(
+            f"Output directory {out} already exists. Choose a new --output_dir, or pass --overwrite=true to replace it."
+        )
+    if not out.is_dir() or (any(out.iterdir()) and not (out / "summary.json").is_file()):
+        raise FileExistsError(
+            f"{out} is not an earlier eval-critic output (it has no summary.json), so --overwrite=true does "
+            "not replace it. Choose another --output_dir."
+        )
 
 
 def evaluate_critic(cfg: EvalCriticConfig) -> dict:
@@ -130,7 +96,8 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
     src = cfg.dataset
     meta = LeRobotDatasetMetadata(src.repo_id, root=src.root, revision=src.revision)
     # Cheap checks first, so a bad flag fails before the critic runs over every episode.
-    out = check_output(cfg.output_dir, [meta.root], cfg.overwrite)
+    check_replaceable(cfg.output_dir, cfg.overwrite)
+    out = check_output_dir(cfg.output_dir, [meta.root], overwrite=True)
     check_episodes(cfg.episodes, meta.total_episodes)
     critic, pre = load_critic(cfg.critic, device=cfg.device)
     check_dataset_fits_critic(critic, meta.features)
@@ -166,7 +133,8 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
                 # At the dataset's own frame rate, so the video plays in real time.
                 plots.write_value_video(frames, ep.values, ep.returns, path, fps=int(meta.fps), title=title)
 
-    write_output(out, [meta.root], write)
+    with atomic_output_dir(out, [meta.root], cfg.overwrite) as work:
+        write(work)
     logger.info("Critic evaluation written to %s", out)
     return summary
 
