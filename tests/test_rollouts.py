@@ -261,4 +261,6 @@ def test_bad_inputs_are_refused(policy, collected, tmp_path, no_simulation):
         rollouts.collect_rollouts(_cfg(policy, tmp_path / "d", tasks=[TASK, "drawer-open-v3", TASK]))
     with pytest.raises(ValueError, match="more than once"):  # also when only evaluating
         rollouts.collect_rollouts(_cfg(policy, None, tasks=[TASK, TASK]))
+    with pytest.raises(FileNotFoundError, match=r"'outputs/no_such_policy' is neither a local policy folder"):
+        rollouts.collect_rollouts(_cfg("outputs/no_such_policy", tmp_path / "e"))
     assert list(tmp_path.iterdir()) == []

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from lerobot.processor import PolicyProcessorPipeline
@@ -20,6 +20,27 @@ def resolve_pretrained_dir(path: str | Path) -> str:
     return str(path)  # a Hub repo id
 
 
+def read_pretrained_config(base: type, name_or_path: str | Path, revision: str | None = None, what: str = "critic") -> tuple[str, Any]:
+    """(source, config): `base.from_pretrained` (a LeRobot config registry) on a training output,
+    checkpoint or pretrained_model folder, or a Hub repo id; a clear error when it is none of them."""
+    from huggingface_hub.errors import HFValidationError
+
+    source = resolve_pretrained_dir(name_or_path)
+    try:
+        # Parse through the base class: the saved config carries its "type" for the registry.
+        return source, base.from_pretrained(source, revision=revision)
+    except (FileNotFoundError, HFValidationError) as e:
+        # Offline, huggingface_hub raises LocalEntryNotFoundError, whose message names neither the
+        # repo nor the local folders that were tried.
+        import huggingface_hub.constants as hf_constants
+
+        offline = " (HF_HUB_OFFLINE is set and it is not in the local cache)" if hf_constants.HF_HUB_OFFLINE else ""
+        raise FileNotFoundError(
+            f"{str(name_or_path)!r} is neither a local {what} folder (config.json in it, in pretrained_model/ or "
+            f"in checkpoints/last/pretrained_model/) nor a model repo reachable on the Hub{offline}: {e}"
+        ) from e
+
+
 def load_critic(
     name_or_path: str | Path, device: str | None = None, revision: str | None = None
 ) -> tuple[WCMRewardModel, PolicyProcessorPipeline]:
@@ -28,7 +49,6 @@ def load_critic(
     The critic also keeps both processors (`critic.preprocessor`, `critic.postprocessor`), so
     saving or pushing it again carries them.
     """
-    from huggingface_hub.errors import HFValidationError
     from lerobot.configs.rewards import RewardModelConfig
     from lerobot.processor import (
         PolicyProcessorPipeline,
@@ -40,20 +60,7 @@ def load_critic(
     from lerobot_wcm.critic.hub import POSTPROCESSOR_FILE, PREPROCESSOR_FILE
     from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 
-    source = resolve_pretrained_dir(name_or_path)
-    try:
-        # Parse through the base class: the saved config carries its "type" for the registry.
-        config = RewardModelConfig.from_pretrained(source, revision=revision)
-    except (FileNotFoundError, HFValidationError) as e:
-        # Offline, huggingface_hub raises LocalEntryNotFoundError, whose message names neither the
-        # repo nor the local folders that were tried.
-        import huggingface_hub.constants as hf_constants
-
-        offline = " (HF_HUB_OFFLINE is set and it is not in the local cache)" if hf_constants.HF_HUB_OFFLINE else ""
-        raise FileNotFoundError(
-            f"{str(name_or_path)!r} is neither a local critic folder (config.json in it, in pretrained_model/ or "
-            f"in checkpoints/last/pretrained_model/) nor a model repo reachable on the Hub{offline}: {e}"
-        ) from e
+    source, config = read_pretrained_config(RewardModelConfig, name_or_path, revision)
     if not isinstance(config, WCMConfig):
         raise ValueError(f"{name_or_path} holds a {config.type!r} reward model, not a WCM critic.")
     if device is not None:

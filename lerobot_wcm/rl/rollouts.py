@@ -132,12 +132,11 @@ def load_policy(name_or_path: str, device: str | None = None) -> tuple[Any, Any,
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     from lerobot.utils.import_utils import register_third_party_plugins
 
-    from lerobot_wcm.critic.loading import resolve_pretrained_dir
+    from lerobot_wcm.critic.loading import read_pretrained_config
 
     # Plugin policy types (ours: weighted_act, recap_pi05, ...) register on discovery, as in lerobot-eval.
     register_third_party_plugins()
-    source = resolve_pretrained_dir(name_or_path)
-    config = PreTrainedConfig.from_pretrained(source)
+    source, config = read_pretrained_config(PreTrainedConfig, name_or_path, what="policy")
     if device is not None:
         config.device = device
     policy = get_policy_class(config.type).from_pretrained(source, config=config)
