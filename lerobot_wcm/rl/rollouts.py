@@ -217,6 +217,8 @@ def _report(cfg: CollectRolloutsConfig, episodes: list[dict]) -> dict:
         "overall": overall,
         # Enough to replay any rollout: its reset state, and its actions from the dataset.
         "rollouts": episodes,
+        # What ran (the dataset card shows it).
+        "command": command_line(),
     }
 
 
@@ -352,7 +354,7 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
             report["first_episode_index"] = previous.total_episodes
             # The reports of the rounds already in the buffer, oldest first.
             report["previous_rounds"] = [*past.pop("previous_rounds", []), past] if past else []
-        (work / ROLLOUTS_META_FILE).write_text(json.dumps({**report, "command": command_line()}, indent=2))
+        (work / ROLLOUTS_META_FILE).write_text(json.dumps(report, indent=2))
     publish(cfg, cfg.output_dir, cfg.repo_id)
     return report
 
