@@ -10,8 +10,8 @@ Training samples are chunks: K-1 frames of history, L = chunk_size consecutive t
 and one more frame (the last target's successor). Every frame of the chunk is encoded once, the
 latents are unfolded into one K-window per frame, and the losses apply wherever their target
 exists: the value at all L+1 windows (the successor's window included), the world prediction at
-the L windows that have a successor. Each target's value therefore equals what the critic computes on that frame's own
-K-window at inference; `tests/test_chunked.py` checks this. Positions inside a window are counted
+the L windows that have a successor. Each target's value therefore equals what the critic
+computes on that frame's own K-window at inference; `tests/test_chunked.py` checks this. Positions inside a window are counted
 from the first frame that exists (padding at an episode start is masked out of the attention).
 """
 
