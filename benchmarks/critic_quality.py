@@ -46,6 +46,8 @@ CRITICS: dict[str, list[str]] = {
     **ABLATIONS,
     **{f"wcm_k{k}": [f"{K}={k}", f"{LAMBDA}={K_SWEEP_LAMBDA}"] for k in (1, 2, 3, 5)},
     **{f"wcm_lambda{lam}": [f"{K}={LAMBDA_SWEEP_K}", f"{LAMBDA}={lam}"] for lam in (0, 0.1, 0.3, 0.4, 0.5, 0.9)},
+    # The categorical value head (201 bins, two-hot cross-entropy) beside the MSE critics.
+    **{f"{name}_categorical": [*ABLATIONS[name], "--reward_model.value_head=categorical"] for name in ("single_frame", "wcm")},
 }
 # Sweep points that are one of the four critics: trained once, reported under both names.
 SAME_AS = {"wcm_k3": "wcm", "wcm_lambda0.4": "wcm", "wcm_lambda0": "history_lambda0"}

@@ -382,3 +382,63 @@ def test_check_dataset_fits_critic_compares_shapes(features, match):
     check_dataset_fits_critic(critic, _meta_features())  # the dataset it was made from fits
     with pytest.raises(ValueError, match=match):
         check_dataset_fits_critic(critic, _meta_features(**features))
+
+
+def test_two_hot_puts_the_target_on_its_two_nearest_bins():
+    from lerobot_wcm.critic.value_head import two_hot
+
+    support = torch.linspace(-1, 1, 201)
+    target = torch.tensor([-1.0, -0.3337, 0.0, 0.5, 0.99999, 1.0, 3.0, -7.0])
+    weights = two_hot(target, support)
+    assert weights.shape == (8, 201) and (weights >= 0).all()
+    assert torch.allclose(weights.sum(-1), torch.ones(8))
+    assert ((weights > 0).sum(-1) <= 2).all()
+    # The expectation is the target itself, clamped to the support's range.
+    assert torch.allclose(weights @ support, target.clamp(-1, 1), atol=1e-6)
+    assert weights[2, 100] == 1.0  # 0.0 sits exactly on the middle bin
+
+
+def test_categorical_value_head_trains_on_the_two_hot_cross_entropy(tmp_path):
+    from lerobot_wcm.critic.value_head import two_hot
+
+    critic = make_critic(value_head="categorical", value_bins=51)
+    batch = make_batch(critic)
+    obs, tasks, valid = critic._prepare(batch)
+    w = critic.config.chunk_size + 1
+    returns = critic.window_returns(batch["return"], tasks, w)
+    out = critic.model(obs, tasks, valid, batch["action"], returns=returns)
+    logits = critic.model.value_head.outputs(out.h)
+    assert logits.shape == (4, w, 51) and out.value.shape == (4, w)
+    support = critic.model.value_head.support
+    assert torch.allclose(out.value, logits.softmax(-1) @ support)
+    assert (out.value.abs() <= 1).all()
+    expected = -(two_hot(returns, support) * logits.log_softmax(-1)).sum(-1).mean()
+    assert torch.allclose(out.loss_value, expected, atol=1e-5)
+    # The value still ignores the action.
+    other = critic.model(obs, tasks, valid, torch.randn_like(batch["action"])).value
+    assert torch.equal(out.value, other)
+    # It learns: a few steps on one batch bring V closer to the returns than at the start. (This
+    # synthetic batch's later windows step past +1, which no real return does: the head clamps.)
+    target = returns.clamp(-1, 1)
+    err0 = (out.value - target).abs().mean()
+    critic.train()
+    opt = torch.optim.Adam(critic.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss, logs = critic.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    critic.eval()
+    after = critic.model(obs, tasks, valid).value
+    assert (after - target).abs().mean() < 0.25 * err0
+    # The support is rebuilt from the config, so a checkpoint round-trips exactly.
+    critic.save_pretrained(tmp_path)
+    loaded = WCMRewardModel.from_pretrained(tmp_path).eval()
+    assert torch.equal(loaded.compute_reward(batch), critic.compute_reward(batch))
+
+
+def test_value_head_settings_are_checked():
+    with pytest.raises(ValueError, match="value_head must be one of"):
+        make_critic(value_head="huber")
+    with pytest.raises(ValueError, match="value_bins must be >= 2"):
+        make_critic(value_head="categorical", value_bins=1)

@@ -8,6 +8,7 @@ from lerobot.configs import FeatureType, NormalizationMode
 from lerobot.configs.rewards import RewardModelConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
+from lerobot_wcm.critic.value_head import VALUE_HEADS
 from lerobot_wcm.data.returns import ReturnDefinition
 
 VISION_ENCODERS = ("cnn", "vit", "hf")
@@ -75,6 +76,10 @@ class WCMConfig(RewardModelConfig):
     dim_feedforward: int = 512
     dropout: float = 0.0
     value_hidden_dim: int = 256
+    # "mse": V regresses the normalised return; "categorical": a distribution over `value_bins`
+    # values spanning [-1, 1], trained with a two-hot cross-entropy (π*0.6); V is its expectation.
+    value_head: str = "mse"
+    value_bins: int = 201
     action_hidden_dim: int = 128
     world_n_blocks: int = 2
     # Start the FiLM gates mostly closed, so the world head begins at "next = current".
@@ -126,6 +131,10 @@ class WCMConfig(RewardModelConfig):
             raise ValueError("Cached latents (latent_features) need vision_encoder='hf' with freeze_vision_encoder=true.")
         if self.trunk not in TRUNKS:
             raise ValueError(f"trunk must be one of {TRUNKS}, got {self.trunk!r}")
+        if self.value_head not in VALUE_HEADS:
+            raise ValueError(f"value_head must be one of {VALUE_HEADS}, got {self.value_head!r}")
+        if self.value_bins < 2:
+            raise ValueError(f"value_bins must be >= 2 (the categorical head's support), got {self.value_bins}")
         if self.sigreg_on not in SIGREG_TARGETS:
             raise ValueError(f"sigreg_on must be one of {SIGREG_TARGETS}, got {self.sigreg_on!r}")
         if self.dim_model % self.n_heads:

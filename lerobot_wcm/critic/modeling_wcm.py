@@ -32,6 +32,7 @@ from lerobot_wcm.critic.encoders import ObservationEncoder
 from lerobot_wcm.critic.inputs import check_frames
 from lerobot_wcm.critic.language import TextConditioner
 from lerobot_wcm.critic.sigreg import SIGReg
+from lerobot_wcm.critic.value_head import ValueHead
 from lerobot_wcm.data.latents import apply_latent_cache, check_latent_cache
 from lerobot_wcm.data.returns import read_return_definition
 
@@ -119,9 +120,7 @@ class WorldCriticModel(nn.Module):
             k = config.n_obs_steps
             self.trunk = nn.Sequential(nn.Linear(k * dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
         self.trunk_norm = nn.LayerNorm(dim)
-        self.value_head = nn.Sequential(
-            nn.Linear(dim, config.value_hidden_dim), nn.GELU(), nn.Linear(config.value_hidden_dim, 1)
-        )
+        self.value_head = ValueHead(dim, config.value_hidden_dim, config.value_head, config.value_bins)
         self.world_head = WorldHead(
             dim, config.action_dim, config.action_hidden_dim, config.world_n_blocks, config.world_gate_bias_init
         )
@@ -178,7 +177,8 @@ class WorldCriticModel(nn.Module):
         z, x = self.encode(obs, tasks)
         t = z.shape[1]
         h = self.trunk_windows(x, valid)
-        out = WCMOutput(value=self.value_head(h).squeeze(-1), h=h, z=z)
+        head_out = self.value_head.outputs(h)
+        out = WCMOutput(value=self.value_head.expectation(head_out), h=h, z=z)
         last = slice(k - 1, t - 1)  # last frames of the windows that have a successor in the batch
         if action is not None and t > k:
             out.z_pred = self.world_head(z[:, last], h[:, :-1], action[:, last])
@@ -187,7 +187,7 @@ class WorldCriticModel(nn.Module):
             return out
 
         value_valid = valid[:, k - 1 :]
-        out.loss_value = _masked_mean((out.value - returns).square(), value_valid)
+        out.loss_value = _masked_mean(self.value_head.loss(head_out, out.value, returns), value_valid)
         loss = out.loss_value
         if self.config.lambda_pred > 0:
             if out.z_pred is None:

@@ -98,4 +98,4 @@ class StreamingCritic:
         self.latents[:, -1] = x[:, 0]
         self.valid[:, -1] = True
         h = self.model.trunk_windows(self.latents, self.valid)
-        return self.model.value_head(h)[:, 0, 0]
+        return self.model.value_head(h)[:, 0]

@@ -38,7 +38,7 @@ from lerobot_wcm.constants import (
     VALUE_KEY,
 )
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
-from lerobot_wcm.data.hub import HubFlags, publish
+from lerobot_wcm.data.hub import HubFlags
 from lerobot_wcm.evaluation.plots import pyplot
 
 logger = logging.getLogger(__name__)
