@@ -113,6 +113,9 @@ def test_card_has_metadata_and_a_usage_snippet():
     assert wcm["return_definition"]["gamma"] == 1.0 and set(wcm["return_definition"]["c_fail"]) == set(TASKS)
     assert 'load_critic("me/wcm")' in card.text
     assert "| reach the red target | 10 | -20 | 0 |" in card.text
+    assert wcm["value_head"] == "mse" and "| Value head | MSE on the normalised return |" in card.text
+    categorical = render_model_card(make_critic(value_head="categorical", value_bins=51).config)
+    assert "| Value head | categorical, 51 bins over [-1, 1]" in categorical.text
 
 
 def test_push_critic_uploads_what_load_critic_needs(trained, labelled_dataset, hub, tmp_path, monkeypatch):

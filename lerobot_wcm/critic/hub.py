@@ -58,6 +58,7 @@ def render_model_card(
             "lambda_pred": config.lambda_pred,
             "eta_sigreg": config.eta_sigreg,
             "sigreg_on": config.sigreg_on,
+            "value_head": config.value_head,
             "encoder": _encoder_name(config),
             "text_encoder": config.text_encoder or "per-task embedding",
             "return_definition": return_meta,
@@ -82,6 +83,8 @@ def render_model_card(
         lambda_pred=config.lambda_pred,
         eta_sigreg=config.eta_sigreg,
         sigreg_on=config.sigreg_on,
+        value_head="MSE on the normalised return" if config.value_head == "mse"
+        else f"categorical, {config.value_bins} bins over [-1, 1], two-hot cross-entropy; V is the expectation",
         normalization=rd.normalization if rd else "n/a",
         gamma=rd.gamma if rd else "n/a",
         return_table=table,
