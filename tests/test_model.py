@@ -38,6 +38,17 @@ def make_batch(critic: WCMRewardModel, b: int = 4, t: int | None = None, seed: i
     return batch
 
 
+def fit(critic: WCMRewardModel, batch: dict, opt: torch.optim.Optimizer, steps: int) -> None:
+    """`steps` optimiser steps of the critic's own training loss on one batch; leaves it in eval mode."""
+    critic.train()
+    for _ in range(steps):
+        loss, _ = critic.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    critic.eval()
+
+
 @pytest.mark.parametrize("cameras", [CAMS[:1], CAMS])
 def test_shapes_and_loss_terms(cameras):
     critic = make_critic(cameras)
@@ -79,14 +90,7 @@ def test_world_head_starts_at_identity_and_then_uses_the_action():
     k = critic.config.n_obs_steps
     assert torch.allclose(out.z_pred, out.z[:, k - 1 : -1], atol=1e-6)
     # A few optimisation steps move it away from identity, through the action.
-    critic.train()
-    opt = torch.optim.SGD(critic.parameters(), lr=0.1)
-    for _ in range(3):
-        loss, _ = critic.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    critic.eval()
+    fit(critic, batch, torch.optim.SGD(critic.parameters(), lr=0.1), steps=3)
     a = torch.randn_like(batch["action"])
     z_pred_1 = critic.model(obs, tasks, valid, a).z_pred
     z_pred_2 = critic.model(obs, tasks, valid, a + 1.0).z_pred
@@ -421,14 +425,7 @@ def test_categorical_value_head_trains_on_the_two_hot_cross_entropy(tmp_path):
     # synthetic batch's later windows step past +1, which no real return does: the head clamps.)
     target = returns.clamp(-1, 1)
     err0 = (out.value - target).abs().mean()
-    critic.train()
-    opt = torch.optim.Adam(critic.parameters(), lr=3e-3)
-    for _ in range(60):
-        loss, logs = critic.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    critic.eval()
+    fit(critic, batch, torch.optim.Adam(critic.parameters(), lr=3e-3), steps=60)
     after = critic.model(obs, tasks, valid).value
     assert (after - target).abs().mean() < 0.25 * err0
     # The support is rebuilt from the config, so a checkpoint round-trips exactly.
