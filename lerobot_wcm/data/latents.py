@@ -16,7 +16,6 @@ the tower, so at inference it reads camera images like any other critic.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_wcm.constants import IMAGES_PREFIX, LATENTS_META_FILE, LATENTS_PREFIX
-from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
+from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, read_record, write_modified_copy
 from lerobot_wcm.data.hub import HubFlags, publish
 
 logger = logging.getLogger(__name__)
@@ -56,8 +55,7 @@ class CacheLatentsConfig(HubFlags):
 
 
 def read_latent_meta(root: str | Path) -> dict | None:
-    path = Path(root) / LATENTS_META_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
+    return read_record(root, LATENTS_META_FILE)
 
 
 def cache_latents(cfg: CacheLatentsConfig) -> Path:

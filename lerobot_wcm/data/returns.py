@@ -9,7 +9,6 @@ always be mapped back to raw returns.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_wcm.constants import RETURNS_META_FILE
+from lerobot_wcm.data.dataset_io import read_record
 
 
 @dataclass
@@ -167,8 +167,8 @@ def check_same_definition(
 
 def read_return_definition(root: str | Path) -> ReturnDefinition | None:
     """The return definition a labelled dataset was written with (meta/wcm_returns.json), if any."""
-    path = Path(root) / RETURNS_META_FILE
-    return ReturnDefinition.from_dict(json.loads(path.read_text())["definition"]) if path.is_file() else None
+    record = read_record(root, RETURNS_META_FILE)
+    return ReturnDefinition.from_dict(record["definition"]) if record is not None else None
 
 
 def episode_rewards(length: int, success: bool, c_fail: float) -> np.ndarray:
