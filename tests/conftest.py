@@ -19,7 +19,6 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 # registers the plugin's types and applies the LeRobot 0.6.1 workarounds (lerobot_wcm.compat).
 import lerobot_policy_wcm  # noqa: E402, F401
 
-
 TRAIN_STEPS = 200
 
 
@@ -71,6 +70,42 @@ def tiny_vit(tmp_path_factory) -> Path:
     from tiny_models import save_tiny_vit
 
     return save_tiny_vit(tmp_path_factory.mktemp("models") / "tiny_vit")
+
+
+@pytest.fixture(scope="session")
+def tiny_gemma(tmp_path_factory) -> Path:
+    """A 2-layer Gemma-3 text decoder 48 wide: not the test critics' dim_model (32), so the hf_lm
+    trunk's projections change the width."""
+    from tiny_models import save_tiny_gemma3_text
+
+    return save_tiny_gemma3_text(tmp_path_factory.mktemp("models") / "tiny_gemma", hidden_size=48)
+
+
+@pytest.fixture(params=["transformer", "frame_stack", "hf_lm"])
+def trunk_flags(request) -> dict:
+    """make_critic flags for each trunk (hf_lm on the tiny Gemma-3), for tests that hold for all."""
+    if request.param == "hf_lm":
+        return {"trunk": "hf_lm", "trunk_pretrained_name": str(request.getfixturevalue("tiny_gemma"))}
+    return {"trunk": request.param}
+
+
+@pytest.fixture(scope="module")
+def tiny_pi():
+    """π0 / π0.5 built while a test module runs are tiny (tests/tiny_models.py)."""
+    from tiny_models import patch_tiny_pi
+
+    patchers = patch_tiny_pi()
+    yield
+    for p in patchers:
+        p.stop()
+
+
+@pytest.fixture(scope="session")
+def tokenizer(tmp_path_factory) -> Path:
+    """A local byte-level BPE tokenizer for the tiny π policies."""
+    from tiny_models import save_tiny_bpe_tokenizer
+
+    return save_tiny_bpe_tokenizer(tmp_path_factory.mktemp("pi_tokenizer") / "tokenizer")
 
 
 def run_lerobot_train(out: Path, steps: int, *flags: str) -> str:

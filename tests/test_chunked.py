@@ -1,4 +1,5 @@
-"""Chunked training computes exactly what the per-window critic computes, on the same weights."""
+"""Chunked training computes exactly what the per-window critic computes, on the same weights,
+for every trunk (`trunk_flags`: transformer, frame_stack, and hf_lm on a tiny Gemma-3)."""
 
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ def _window(batch: dict, start: int, length: int) -> dict:
     return out
 
 
-def test_chunk_values_equal_per_window_values():
-    critic = make_critic(chunk_size=6)
+def test_chunk_values_equal_per_window_values(trunk_flags):
+    critic = make_critic(chunk_size=6, **trunk_flags)
     batch = _chunk_with_boundaries(critic)
     k = critic.config.n_obs_steps
     obs, tasks, valid = critic._prepare(batch)
@@ -44,8 +45,8 @@ def test_chunk_values_equal_per_window_values():
         assert torch.allclose(chunk.value[exists, w], alone[exists], atol=1e-6), w
 
 
-def test_chunk_losses_equal_the_mean_of_per_window_losses():
-    critic = make_critic(chunk_size=5, eta_sigreg=0.0)
+def test_chunk_losses_equal_the_mean_of_per_window_losses(trunk_flags):
+    critic = make_critic(chunk_size=5, eta_sigreg=0.0, **trunk_flags)
     batch = _chunk_with_boundaries(critic)
     k = critic.config.n_obs_steps
     obs, tasks, valid = critic._prepare(batch)

@@ -131,7 +131,7 @@ def test_bad_cache_requests(cache, labelled_dataset, tiny_vit, tmp_path):
     from lerobot_wcm.data.latents import CacheLatentsConfig, cache_latents
 
     def run(root, **kw):
-        cfg = CacheLatentsConfig(DatasetSource("local/x", str(root)), str(tiny_vit), tmp_path / f"out{len(kw)}", **kw)
+        cfg = CacheLatentsConfig(DatasetSource("local/x", str(root)), tmp_path / f"out{len(kw)}", str(tiny_vit), **kw)
         return cache_latents(cfg)
 
     with pytest.raises(ValueError, match="already a latent cache"):
@@ -139,9 +139,9 @@ def test_bad_cache_requests(cache, labelled_dataset, tiny_vit, tmp_path):
     with pytest.raises(ValueError, match="Fix --image_features"):
         run(labelled_dataset, image_features=["observation.images.wrist"])
     with pytest.raises(FileExistsError):
-        cache_latents(CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), str(tiny_vit), cache))
+        cache_latents(CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), cache, str(tiny_vit)))
     missing = tmp_path / "no_such_tower"
-    cfg = CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), str(missing), tmp_path / "out_missing")
+    cfg = CacheLatentsConfig(DatasetSource("local/x", str(labelled_dataset)), tmp_path / "out_missing", str(missing))
     with pytest.raises(OSError, match="Cannot load the vision tower.*no_such_tower.*Fix --vision_pretrained_name"):
         cache_latents(cfg)
     assert not (tmp_path / "out_missing").exists()

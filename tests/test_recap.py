@@ -16,7 +16,7 @@ from lerobot.lerobot_types import TransitionKey
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from safetensors.torch import load_file, save_file
-from tiny_models import TINY_PI_FLAGS, patch_tiny_pi, save_tiny_bpe_tokenizer
+from tiny_models import TINY_PI_FLAGS
 
 from lerobot_wcm.rl.recap.configuration_recap import RecapPI0Config, RecapPI05Config
 from lerobot_wcm.rl.recap.modeling_recap import (
@@ -177,19 +177,6 @@ def test_cfg_combination_on_a_toy_model(beta):
 
 
 # --- Tiny π0.5 / π0 ----------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def tiny_pi():
-    patchers = patch_tiny_pi()
-    yield
-    for p in patchers:
-        p.stop()
-
-
-@pytest.fixture(scope="module")
-def tokenizer(tmp_path_factory) -> Path:
-    return save_tiny_bpe_tokenizer(tmp_path_factory.mktemp("recap") / "tokenizer")
 
 
 def tiny_config(policy_type: str, tokenizer: Path, **fields):

@@ -379,3 +379,34 @@ def test_an_interrupted_lerobot_train_run_is_resumed_by_lerobot_train(labelled_d
     assert "Resuming data order" in (out / "logs" / "train.log").read_text()
     assert (ckpts / "last").resolve().name == "000002" and not list(out.glob("critic.superseded-*"))
     assert json.loads(state_file.read_text())["train"]["status"] == "done"
+
+
+def test_the_siglip_gemma_recipe_caches_the_frozen_tower_and_trains_an_lm_trunk():
+    steps, _ = expand(load_recipe(find_recipe("wcm_critic_siglip_gemma")), {"repo_id": "me/data", "root": "d", "out": "o"})
+    argv = {s.name: s.argv for s in steps}
+    assert list(argv) == ["label_returns", "cache_latents", "train_critic", "eval_critic"]
+    assert argv["cache_latents"] == (
+        "lerobot-wcm", "cache-latents", "--dataset.repo_id=me/data_returns", "--dataset.root=o/data/returns",
+        "--vision_pretrained_name=google/siglip-base-patch16-224", "--device=cuda",
+        "--output_dir=o/data/latents", "--output_repo_id=me/data_latents",
+    )  # fmt: skip
+    train = argv["train_critic"]
+    assert train[0] == "lerobot-train"
+    assert {
+        "--reward_model.type=wcm", "--reward_model.vision_encoder=hf",
+        "--reward_model.vision_pretrained_name=google/siglip-base-patch16-224",  # the tower the cache was made with
+        "--reward_model.freeze_vision_encoder=true", "--reward_model.trunk=hf_lm",
+        "--reward_model.trunk_pretrained_name=google/gemma-3-270m", "--reward_model.dim_model=640",
+        "--dataset.repo_id=me/data_latents", "--dataset.root=o/data/latents", "--output_dir=o/critic",
+    } <= set(train)  # fmt: skip
+    # Its --reward_model flags parse into a valid critic config (parsing needs no Hub).
+    import draccus
+
+    from lerobot_wcm.critic.configuration_wcm import WCMConfig
+
+    flags = [f"--{a.removeprefix('--reward_model.')}" for a in train if a.startswith("--reward_model.")]
+    flags = [f for f in flags if not f.startswith(("--type=", "--device="))] + ["--device=cpu"]
+    config = draccus.parse(WCMConfig, args=flags)
+    assert (config.trunk, config.trunk_pretrained_name, config.freeze_vision_encoder) == ("hf_lm", "google/gemma-3-270m", True)
+    # Evaluation reads the labelled images: the trained critic holds the tower.
+    assert "--dataset.root=o/data/returns" in argv["eval_critic"] and "--critic=o/critic" in argv["eval_critic"]

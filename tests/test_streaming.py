@@ -27,8 +27,8 @@ def _full_values(critic, ep: dict, task: str) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("k", [1, 3])
-def test_streaming_equals_full_recomputation_and_resets_per_env(k):
-    critic = make_critic(n_obs_steps=k)
+def test_streaming_equals_full_recomputation_and_resets_per_env(k, trunk_flags):
+    critic = make_critic(n_obs_steps=k, **trunk_flags)
     tasks = ["reach the red target", "reach the blue target"]
     # Env 0 runs one episode of 7 steps; env 1 runs episodes of 3 and 4 steps (auto-reset).
     env0 = _episode(7, seed=1)

@@ -60,6 +60,29 @@ def save_tiny_vit(path: Path, image_size: int = 32, seed: int = 0) -> Path:
     return path
 
 
+def save_tiny_gemma3_text(path: Path, hidden_size: int = 32, seed: int = 0) -> Path:
+    """A 2-layer Gemma-3 text decoder (the base model `AutoModel` loads for gemma-3-270m), random
+    weights drawn from `seed`. Its layers are sliding-window and global alike, as in the real one."""
+    import torch
+    from transformers import Gemma3TextConfig, Gemma3TextModel
+
+    torch.manual_seed(seed)
+    config = Gemma3TextConfig(
+        vocab_size=len(WORDS) + 2,
+        hidden_size=hidden_size,
+        intermediate_size=2 * hidden_size,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=16,
+        max_position_embeddings=64,
+        sliding_window=4,
+        layer_types=["sliding_attention", "full_attention"],
+    )
+    Gemma3TextModel(config).save_pretrained(path)
+    return path
+
+
 # --- Tiny π0 / π0.5 -------------------------------------------------------------------------
 # LeRobot 0.6.1 hard-codes the Gemma sizes (get_gemma_config: 8 heads, width 2048 / 1024) and the
 # SigLIP tower and projector width (PaliGemmaWithExpertModel.__init__), so a tiny π model needs
@@ -143,6 +166,140 @@ def save_tiny_bpe_tokenizer(path: Path) -> Path:
     )
     tok.train_from_iterator(corpus, trainer)
     PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>").save_pretrained(path)
+    return path
+
+
+def save_tiny_pi_vla(path: Path, policy_type: str, tokenizer: Path, seed: int = 0) -> Path:
+    """A stock tiny π0 / π0.5 checkpoint with its processors, as lerobot-train saves a policy, for
+    the toy dataset's features (one 32 px camera, 2-d state and action). Build and load it under
+    patch_tiny_pi()."""
+    import importlib
+    from unittest import mock
+
+    import torch
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.pi0 import PI0Config, PI0Policy, make_pi0_pre_post_processors
+    from lerobot.policies.pi05 import PI05Config, PI05Policy, make_pi05_pre_post_processors
+    from lerobot.processor import TokenizerProcessorStep
+
+    config_cls, policy_cls, make_processors = {
+        "pi0": (PI0Config, PI0Policy, make_pi0_pre_post_processors),
+        "pi05": (PI05Config, PI05Policy, make_pi05_pre_post_processors),
+    }[policy_type]
+    features = {
+        "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, TINY_PI_IMAGE_SIZE, TINY_PI_IMAGE_SIZE)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+    }
+    config = config_cls(**TINY_PI_FLAGS, input_features=features, output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
+    torch.manual_seed(seed)
+    policy_cls(config).save_pretrained(path)
+    # Stats of the toy data's range: state and action in [-1, 1].
+    stats = {
+        key: {"mean": torch.zeros(2), "std": torch.ones(2) * 0.5, "min": -torch.ones(2), "max": torch.ones(2),
+              "q01": -torch.ones(2), "q99": torch.ones(2)}
+        for key in ("observation.state", "action")
+    }  # fmt: skip
+    # The stock factories name the Hub's PaliGemma tokenizer, which the tests do not have: they get the local one.
+    def local_tokenizer(**kw):
+        return TokenizerProcessorStep(**{**kw, "tokenizer_name": str(tokenizer)})
+
+    with mock.patch.object(importlib.import_module(make_processors.__module__), "TokenizerProcessorStep", local_tokenizer):
+        pre, post = make_processors(config, stats)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path
+
+# --- Tiny SmolVLA ---------------------------------------------------------------------------
+# SmolVLA builds its VLM from `vlm_model_name` (AutoConfig and AutoProcessor.from_pretrained), so
+# a tiny one is a local SmolVLM folder: a 2-layer Llama text model 64 wide and a 1-layer vision
+# tower over 32 px images in 8 px patches (16 patches, pixel-shuffled to 4 image tokens).
+SMOLVLM_SPECIAL_TOKENS = {
+    "fake_image_token": "<fake_token_around_image>",
+    "image_token": "<image>",
+    "global_image_token": "<global-img>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
+# Image special tokens and padding to prefix_length are on, so the tests see every part of the
+# prefix: per image <fake><global-img> 4 image tokens <fake>, the language, the state, padding.
+TINY_SMOLVLA_FLAGS = {
+    "resize_imgs_with_padding": (TINY_PI_IMAGE_SIZE, TINY_PI_IMAGE_SIZE),
+    "num_vlm_layers": 2,
+    "num_expert_layers": 2,
+    "chunk_size": 4,
+    "n_action_steps": 4,
+    "num_steps": 2,
+    "max_state_dim": 8,
+    "max_action_dim": 8,
+    "tokenizer_max_length": 16,
+    "add_image_special_tokens": True,
+    "prefix_length": 40,
+    "load_vlm_weights": False,
+    "device": "cpu",
+}
+
+
+def save_tiny_smolvlm(path: Path) -> Path:
+    """A tiny SmolVLM folder (config, processor and a byte-level BPE tokenizer with SmolVLM's
+    special tokens) that SmolVLA's AutoConfig / AutoProcessor.from_pretrained load offline. It
+    holds no weights: SmolVLA builds the VLM from the config (load_vlm_weights=False) and saves
+    them in its own checkpoint. SmolVLMProcessor needs `num2words` (LeRobot's smolvla extra)."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
+    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+
+    tok = Tokenizer(models.BPE(unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(
+        vocab_size=320,
+        special_tokens=["<pad>", "<unk>", *SMOLVLM_SPECIAL_TOKENS.values()],
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+    )
+    tok.train_from_iterator([f"{w}\n" for w in WORDS] + [" ".join(WORDS)], trainer)
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>", extra_special_tokens=SMOLVLM_SPECIAL_TOKENS
+    )
+    size = {"longest_edge": TINY_PI_IMAGE_SIZE}
+    image_processor = SmolVLMImageProcessor(size=size, max_image_size=size)
+    SmolVLMProcessor(image_processor, tokenizer, SmolVLMVideoProcessor(), image_seq_len=4).save_pretrained(path)
+    text = {
+        "vocab_size": len(tokenizer), "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+        "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 16, "max_position_embeddings": 128,
+        "pad_token_id": tokenizer.pad_token_id,
+    }  # fmt: skip
+    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+              "image_size": TINY_PI_IMAGE_SIZE, "patch_size": 8}  # fmt: skip
+    SmolVLMConfig(
+        text_config=text, vision_config=vision, scale_factor=2, pad_token_id=tokenizer.pad_token_id,
+        image_token_id=tokenizer.convert_tokens_to_ids(SMOLVLM_SPECIAL_TOKENS["image_token"]),
+    ).save_pretrained(path)  # fmt: skip
+    return path
+
+
+def save_tiny_smolvla_vla(
+    path: Path, vlm: Path, cameras: tuple[str, ...] = ("observation.images.top",), seed: int = 0, **flags
+) -> Path:
+    """A stock tiny SmolVLA checkpoint on the tiny SmolVLM folder `vlm` (save_tiny_smolvlm), with
+    its processors, for the toy dataset's features (32 px cameras, 2-d state and action). `flags`
+    override TINY_SMOLVLA_FLAGS. The stock processor factory tokenizes with `vlm_model_name`, the
+    local folder, so nothing is patched."""
+    import torch
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.smolvla import SmolVLAConfig, SmolVLAPolicy, make_smolvla_pre_post_processors
+
+    features = {c: PolicyFeature(FeatureType.VISUAL, (3, TINY_PI_IMAGE_SIZE, TINY_PI_IMAGE_SIZE)) for c in cameras}
+    features["observation.state"] = PolicyFeature(FeatureType.STATE, (2,))
+    config = SmolVLAConfig(
+        **{**TINY_SMOLVLA_FLAGS, **flags}, vlm_model_name=str(vlm), input_features=features,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+    )  # fmt: skip
+    torch.manual_seed(seed)
+    SmolVLAPolicy(config).save_pretrained(path)
+    # Stats of the toy data's range: state and action in [-1, 1].
+    stats = {key: {"mean": torch.zeros(2), "std": torch.ones(2) * 0.5} for key in ("observation.state", "action")}
+    pre, post = make_smolvla_pre_post_processors(config, stats)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
     return path
 
 

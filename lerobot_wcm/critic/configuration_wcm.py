@@ -11,8 +11,11 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot_wcm.critic.value_head import VALUE_HEADS
 from lerobot_wcm.data.returns import ReturnDefinition
 
-VISION_ENCODERS = ("cnn", "vit", "hf")
-TRUNKS = ("transformer", "frame_stack")
+VISION_ENCODERS = ("cnn", "vit", "hf", "vla_prefix")
+# Encoders whose frozen features `lerobot-wcm cache-latents` can store.
+CACHEABLE_ENCODERS = ("hf", "vla_prefix")
+VLA_POOLINGS = ("mean", "per_camera")
+TRUNKS = ("transformer", "frame_stack", "hf_lm")
 SIGREG_TARGETS = ("z", "h")
 
 
@@ -38,11 +41,25 @@ class WCMConfig(RewardModelConfig):
 
     # --- Observation encoder (each frame on its own -> z in R^dim_model) ---
     # "cnn" or "vit": small encoders trained from scratch (fast on a CPU); "hf": any Hugging Face
-    # vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained.
+    # vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained; "vla_prefix": a LeRobot
+    # π0 / π0.5 policy's own prefix (its image and language tokens through its VLM, with its own
+    # preprocessing), the features the on-policy critic reads.
     vision_encoder: str = "cnn"
     # Hub id or local path of the tower, for vision_encoder="hf".
     vision_pretrained_name: str | None = None
-    freeze_vision_encoder: bool = False
+    # None: frozen for "vla_prefix", trained for every other encoder.
+    freeze_vision_encoder: bool | None = None
+    # For vision_encoder="vla_prefix": the π0 / π0.5 checkpoint (Hub id or folder) and revision.
+    # In this mode the instruction reaches the critic inside the prefix (no text conditioner), and
+    # so does the state where the policy reads it (π0.5's prompt), unnormalised by the critic.
+    vla_path: str | None = None
+    vla_revision: str | None = None
+    # "mean": one latent per frame, the mean over the prefix's image and language tokens (RLinf's
+    # π0.5 critic); "per_camera": each camera's image-token mean, fused like towers' cameras.
+    vla_pooling: str = "mean"
+    # Filled when the critic is created: the fingerprint of the VLA it reads (weights and
+    # preprocessing). A critic whose vla_path later gives another fingerprint is refused.
+    vla_fingerprint: str | None = None
     # Images are resized to this square size before encoding (None keeps the dataset's size;
     # "hf" towers always use their own image size).
     image_size: int | None = None
@@ -68,8 +85,21 @@ class WCMConfig(RewardModelConfig):
 
     # --- Trunk and heads ---
     # "transformer": the causal history trunk; "frame_stack": the K latents concatenated into an
-    # MLP (the frame-stack baseline of the paper's ablations).
+    # MLP (the frame-stack baseline of the paper's ablations); "hf_lm": a pretrained causal LM
+    # (e.g. google/gemma-3-270m) over the K frames, its width projected from and to dim_model
+    # (n_layers, n_heads and dim_feedforward then only size the rest of the critic).
     trunk: str = "transformer"
+    # Hub id or local folder of the LM, for trunk="hf_lm" (loaded with transformers' AutoModel;
+    # the base decoder, or the text decoder of a multimodal checkpoint).
+    trunk_pretrained_name: str | None = None
+    # hf_lm: keep the LM's weights fixed (and the LM in eval mode); the projections still train.
+    freeze_trunk: bool = False
+    # hf_lm: > 0 trains LoRA adapters of this rank on the LM's attention projections (the LM itself
+    # frozen); needs peft (`pip install 'lerobot_policy_wcm[lora]'`). 0 trains the whole LM (or,
+    # with freeze_trunk, none of it).
+    trunk_lora_rank: int = 0
+    # LoRA's alpha (the adapters' scale is alpha / rank); None means 2 * rank.
+    trunk_lora_alpha: float | None = None
     dim_model: int = 128
     n_heads: int = 4
     n_layers: int = 2
@@ -127,10 +157,24 @@ class WCMConfig(RewardModelConfig):
             raise ValueError(f"vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}")
         if self.vision_encoder == "hf" and not self.vision_pretrained_name:
             raise ValueError("vision_encoder='hf' needs --reward_model.vision_pretrained_name=<hub id or path>")
-        if self.latent_features and (self.vision_encoder != "hf" or not self.freeze_vision_encoder):
-            raise ValueError("Cached latents (latent_features) need vision_encoder='hf' with freeze_vision_encoder=true.")
+        if self.freeze_vision_encoder is None:
+            self.freeze_vision_encoder = self.vision_encoder == "vla_prefix"
+        if self.vision_encoder == "vla_prefix":
+            if not self.vla_path:
+                raise ValueError("vision_encoder='vla_prefix' needs --reward_model.vla_path=<π0 / π0.5 checkpoint: hub id or path>")
+            if self.vla_pooling not in VLA_POOLINGS:
+                raise ValueError(f"vla_pooling must be one of {VLA_POOLINGS}, got {self.vla_pooling!r}")
+            # The instruction is inside the prefix, and the policy normalises the state it reads itself.
+            self.text_encoder = None
+            self.normalization_mapping = {**self.normalization_mapping, "STATE": NormalizationMode.IDENTITY}
+        if self.latent_features and (self.vision_encoder not in CACHEABLE_ENCODERS or not self.freeze_vision_encoder):
+            raise ValueError(
+                f"Cached latents (latent_features) need a frozen vision_encoder in {CACHEABLE_ENCODERS} "
+                "(freeze_vision_encoder=true)."
+            )
         if self.trunk not in TRUNKS:
             raise ValueError(f"trunk must be one of {TRUNKS}, got {self.trunk!r}")
+        self._check_trunk()
         if self.value_head not in VALUE_HEADS:
             raise ValueError(f"value_head must be one of {VALUE_HEADS}, got {self.value_head!r}")
         if self.value_bins < 2:
@@ -141,6 +185,28 @@ class WCMConfig(RewardModelConfig):
             raise ValueError(f"dim_model ({self.dim_model}) must be divisible by n_heads ({self.n_heads})")
         if self.lambda_pred < 0 or self.eta_sigreg < 0:
             raise ValueError("lambda_pred and eta_sigreg must be >= 0")
+
+    def _check_trunk(self) -> None:
+        if self.trunk == "hf_lm" and not self.trunk_pretrained_name:
+            raise ValueError(
+                "trunk='hf_lm' needs --reward_model.trunk_pretrained_name=<hub id or folder of a causal LM, "
+                "e.g. google/gemma-3-270m>"
+            )
+        if self.trunk != "hf_lm":
+            # The pretrained-LM settings on another trunk would be ignored silently.
+            defaults = {"trunk_pretrained_name": None, "freeze_trunk": False, "trunk_lora_rank": 0, "trunk_lora_alpha": None}
+            set_lm = [name for name, default in defaults.items() if getattr(self, name) != default]
+            if set_lm:
+                raise ValueError(f"{', '.join(set_lm)} only apply to trunk='hf_lm' (this critic's trunk is {self.trunk!r}).")
+        if self.trunk_lora_rank < 0:
+            raise ValueError(f"trunk_lora_rank must be >= 0 (0: no LoRA), got {self.trunk_lora_rank}")
+        if self.trunk_lora_rank > 0 and self.freeze_trunk:
+            raise ValueError(
+                "trunk_lora_rank > 0 already freezes the LM and trains only its LoRA adapters; freeze_trunk=true "
+                "would freeze those too. Set one of them."
+            )
+        if self.trunk_lora_alpha is not None and (self.trunk_lora_rank == 0 or self.trunk_lora_alpha <= 0):
+            raise ValueError(f"trunk_lora_alpha ({self.trunk_lora_alpha}) needs trunk_lora_rank > 0 and must be > 0")
 
     # Delta indices of a training chunk: K-1 frames of history, the L targets t..t+L-1, and
     # t+L (the last target's successor, the world head's target); one action per frame but the
@@ -165,8 +231,11 @@ class WCMConfig(RewardModelConfig):
 
     @property
     def state_key(self) -> str | None:
+        """The state the critic reads: projected into each frame latent, or handed to the VLA
+        (whatever use_state says, since the policy decides whether its prefix reads it)."""
         key = "observation.state"
-        return key if self.use_state and key in self.input_features else None
+        wanted = self.use_state or self.vision_encoder == "vla_prefix"
+        return key if wanted and key in self.input_features else None
 
     @property
     def observation_keys(self) -> list[str]:

@@ -1,21 +1,19 @@
 """Observation encoders: each frame on its own -> a latent z in R^dim_model.
 
-Three kinds sit behind one interface (`FrameEncoder.forward(images [N, C, H, W] in [0, 1]) ->
-[N, dim]`): a small CNN or ViT trained from scratch, and any Hugging Face vision tower. The π0 /
-π0.5 VLM-prefix encoder plugs in by adding a class here and a name to `make_frame_encoder`.
+Three kinds sit behind one interface (`forward(images [N, C, H, W] in [0, 1]) -> [N, dim]`): a
+small CNN or ViT trained from scratch, and any Hugging Face vision tower. The π0 / π0.5 prefix
+(`lerobot_wcm.critic.vla_prefix`) reads a whole frame (cameras, instruction, state) at once.
 `ObservationEncoder` fuses the cameras (with a per-camera embedding) and adds the projected state.
 """
 
 from __future__ import annotations
-
-import hashlib
-import json
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_wcm.critic.configuration_wcm import WCMConfig
+from lerobot_wcm.critic.fingerprint import tensors_fingerprint
 
 
 class CNNEncoder(nn.Module):
@@ -105,18 +103,9 @@ class HFVisionTower(nn.Module):
         return out.last_hidden_state[:, 0] if pooled is None else pooled
 
     def fingerprint(self) -> str:
-        """SHA-256 of everything that determines the features: weights, input size, mean/std.
-
-        Two towers with the same fingerprint give the same features whatever their names or
-        paths; any changed weight gives another fingerprint.
-        """
-        digest = hashlib.sha256()
-        digest.update(json.dumps([self.image_size, self.mean.flatten().tolist(), self.std.flatten().tolist()]).encode())
-        for name, tensor in sorted(self.tower.state_dict().items()):
-            t = tensor.detach().cpu().contiguous().reshape(-1)
-            digest.update(f"{name}:{t.dtype}:{tuple(tensor.shape)}".encode())
-            digest.update(t.view(torch.uint8).numpy().tobytes())
-        return digest.hexdigest()
+        """SHA-256 of everything that determines the features: weights, input size, mean/std."""
+        extra = [self.image_size, self.mean.flatten().tolist(), self.std.flatten().tolist()]
+        return tensors_fingerprint(self.tower.state_dict(), extra)
 
 
 class HFVisionEncoder(nn.Module):
@@ -129,6 +118,10 @@ class HFVisionEncoder(nn.Module):
         super().__init__()
         self.backbone = HFVisionTower(name_or_path, freeze)
         self.proj = nn.Linear(self.backbone.feature_dim, dim)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.backbone.feature_dim
 
     def project(self, features: Tensor) -> Tensor:
         if features.shape[-1] != self.backbone.feature_dim:
@@ -158,8 +151,10 @@ class ObservationEncoder(nn.Module):
     """Encode every camera of a frame with one shared encoder, fuse them, add the state.
 
     Fusion is attention pooling: a learned query attends over the camera tokens, each tagged with
-    its own camera embedding, so the critic knows which view a feature came from. (Summing
-    tokens plus embeddings would turn the embeddings into a constant bias.)
+    its own token embedding, so the critic knows which view a feature came from. (Summing
+    tokens plus embeddings would turn the embeddings into a constant bias.) A VLA prefix reads all
+    cameras, the instruction and the state of a frame together and gives one token (mean pooling)
+    or one per camera.
     """
 
     def __init__(self, config: WCMConfig):
@@ -167,53 +162,76 @@ class ObservationEncoder(nn.Module):
         self.camera_keys = config.camera_keys
         self.state_key = config.state_key
         self.latent_features = config.latent_features
+        self.vla = config.vision_encoder == "vla_prefix"
         dim = config.dim_model
         self.encoder: nn.Module | None = None
         if self.camera_keys:
             c, h, w = config.input_features[self.camera_keys[0]].shape
-            for key in self.camera_keys[1:]:
-                if tuple(config.input_features[key].shape) != (c, h, w):
-                    raise ValueError(
-                        f"All cameras must share one shape; {key} is {config.input_features[key].shape}, "
-                        f"{self.camera_keys[0]} is {(c, h, w)}. Set --reward_model.image_size to resize them."
-                    )
+            n_tokens = len(self.camera_keys)
+            if self.vla:
+                from lerobot_wcm.critic.vla_prefix import VLAPrefixEncoder
+
+                self.encoder = VLAPrefixEncoder(
+                    config.vla_path, config.vla_revision, self.camera_keys, config.vla_pooling,
+                    config.freeze_vision_encoder, dim,
+                )  # fmt: skip
+                n_tokens = len(self.encoder.backbone.tokens)
+                if self.encoder.backbone.reads_state and self.state_key is None:
+                    raise ValueError(f"The VLA at {config.vla_path!r} reads observation.state, which the dataset does not have.")
+            else:
+                for key in self.camera_keys[1:]:
+                    if tuple(config.input_features[key].shape) != (c, h, w):
+                        raise ValueError(
+                            f"All cameras must share one shape; {key} is {config.input_features[key].shape}, "
+                            f"{self.camera_keys[0]} is {(c, h, w)}. Set --reward_model.image_size to resize them."
+                        )
+                self.encoder = make_frame_encoder(config, c, config.image_size or h)
             self.image_size = config.image_size
-            self.encoder = make_frame_encoder(config, c, config.image_size or h)
-            self.camera_embedding = nn.Parameter(torch.randn(len(self.camera_keys), dim) * 0.02)
+            self.camera_embedding = nn.Parameter(torch.randn(n_tokens, dim) * 0.02)
             self.pool_query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
             self.pool = nn.MultiheadAttention(dim, config.n_heads, batch_first=True)
-        if self.state_key is not None:
+        elif self.vla:
+            raise ValueError("vision_encoder='vla_prefix' needs at least one camera the VLA reads.")
+        if self.state_key is not None and not self.vla:
             state_dim = config.input_features[self.state_key].shape[0]
             self.state_proj = nn.Sequential(nn.Linear(state_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
-    def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """Latents [B, T, dim] for inputs shaped [B, T, ...] (T frames per sample).
+    def cached(self, batch: dict[str, Tensor]) -> bool:
+        """Whether the batch holds a latent cache's features instead of the camera images."""
+        return self.latent_features is not None and next(iter(self.latent_features.values())) in batch
 
-        A camera comes as images or, from a latent cache, as its tower features [B, T, F] under
-        `latent_features[camera]`; the tower then does not run.
+    def _tokens(self, batch: dict[str, Tensor], tasks: list[str], b: int, t: int) -> Tensor:
+        """[B*T, n_tokens, dim] from the cache, the VLA prefix or the per-camera encoder."""
+        if self.cached(batch):
+            features = torch.stack([batch[k] for k in self.latent_features.values()], dim=2)  # [B, T, n_tok, F]
+            return self.encoder.project(features.flatten(0, 1))
+        if self.vla:
+            keys = [*self.camera_keys, *([self.state_key] if self.state_key else [])]
+            frames = {k: batch[k].flatten(0, 1) for k in keys}  # [B*T, ...] per key
+            return self.encoder(frames, [task for task in tasks for _ in range(t)])
+        images = torch.stack([batch[k] for k in self.camera_keys], dim=2)  # [B, T, n_cam, C, H, W]
+        flat = images.flatten(0, 2)
+        # Both sides: a non-square input of the right width must be resized too.
+        if self.image_size is not None and tuple(flat.shape[-2:]) != (self.image_size, self.image_size):
+            flat = F.interpolate(flat, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
+        return self.encoder(flat).view(b * t, len(self.camera_keys), -1)
+
+    def forward(self, batch: dict[str, Tensor], tasks: list[str]) -> Tensor:
+        """Latents [B, T, dim] for inputs shaped [B, T, ...] (T frames per sample), one task per sample.
+
+        A camera comes as images or, from a latent cache, as its frozen encoder's features
+        [B, T, F] under the columns of `latent_features`; the encoder then does not run.
         """
         parts: list[Tensor] = []
         if self.encoder is not None:
-            cached = self.latent_features is not None and self.camera_keys[0] not in batch
-            keys = [self.latent_features[k] for k in self.camera_keys] if cached else self.camera_keys
-            first = batch[keys[0]]
+            first = batch[next(iter(self.latent_features.values()))] if self.cached(batch) else batch[self.camera_keys[0]]
             b, t = first.shape[:2]
-            if cached:
-                features = torch.stack([batch[k] for k in keys], dim=2).flatten(0, 2)  # [B*T*n_cam, F]
-                tokens = self.encoder.project(features)
-            else:
-                images = torch.stack([batch[k] for k in keys], dim=2)  # [B, T, n_cam, C, H, W]
-                flat = images.flatten(0, 2)
-                # Both sides: a non-square input of the right width must be resized too.
-                if self.image_size is not None and tuple(flat.shape[-2:]) != (self.image_size, self.image_size):
-                    flat = F.interpolate(flat, size=(self.image_size, self.image_size), mode="bilinear", antialias=True)
-                tokens = self.encoder(flat)
-            tokens = tokens.view(b * t, len(keys), -1) + self.camera_embedding
-            if len(keys) == 1:
+            tokens = self._tokens(batch, tasks, b, t) + self.camera_embedding
+            if tokens.shape[1] == 1:
                 fused = tokens[:, 0]
             else:
                 fused = self.pool(self.pool_query.expand(len(tokens), -1, -1), tokens, tokens, need_weights=False)[0][:, 0]
             parts.append(fused.view(b, t, -1))
-        if self.state_key is not None:
+        if self.state_key is not None and not self.vla:
             parts.append(self.state_proj(batch[self.state_key]))
         return parts[0] if len(parts) == 1 else parts[0] + parts[1]

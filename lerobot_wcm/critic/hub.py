@@ -30,10 +30,26 @@ POSTPROCESSOR_FILE = f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
 
 
 def _encoder_name(config: WCMConfig) -> str:
+    if config.vision_encoder == "vla_prefix":
+        frozen = "frozen" if config.freeze_vision_encoder else "trained"
+        revision = f"@{config.vla_revision}" if config.vla_revision else ""
+        return f"the prefix of the VLA {config.vla_path}{revision} ({frozen}, {config.vla_pooling} pooling)"
     if config.vision_encoder == "hf":
         frozen = "frozen" if config.freeze_vision_encoder else "trained"
         return f"{config.vision_pretrained_name} ({frozen})"
     return f"{config.vision_encoder} (from scratch)"
+
+
+def _trunk_name(config: WCMConfig) -> str:
+    if config.trunk == "hf_lm":
+        if config.trunk_lora_rank > 0:
+            how = f"frozen, with LoRA rank {config.trunk_lora_rank} adapters on its attention"
+        else:
+            how = "frozen" if config.freeze_trunk else "trained"
+        return f"pretrained causal LM {config.trunk_pretrained_name} ({how}) over the K frames, projected from/to {config.dim_model}"
+    if config.trunk == "frame_stack":
+        return "frame stack: the K latents concatenated into an MLP"
+    return f"causal transformer, {config.n_layers} layers, {config.n_heads} heads"
 
 
 def render_model_card(
@@ -59,6 +75,7 @@ def render_model_card(
             "eta_sigreg": config.eta_sigreg,
             "sigreg_on": config.sigreg_on,
             "value_head": config.value_head,
+            "trunk": config.trunk,
             "encoder": _encoder_name(config),
             "text_encoder": config.text_encoder or "per-task embedding",
             "return_definition": return_meta,
@@ -80,6 +97,7 @@ def render_model_card(
         dim_model=config.dim_model,
         n_layers=config.n_layers,
         n_heads=config.n_heads,
+        trunk=_trunk_name(config),
         lambda_pred=config.lambda_pred,
         eta_sigreg=config.eta_sigreg,
         sigreg_on=config.sigreg_on,

@@ -32,6 +32,7 @@ from lerobot_wcm.critic.encoders import ObservationEncoder
 from lerobot_wcm.critic.inputs import check_frames
 from lerobot_wcm.critic.language import TextConditioner
 from lerobot_wcm.critic.sigreg import SIGReg
+from lerobot_wcm.critic.trunk import allowed_attention, frame_positions, make_trunk
 from lerobot_wcm.critic.value_head import ValueHead
 from lerobot_wcm.data.latents import apply_latent_cache, check_latent_cache
 from lerobot_wcm.data.returns import read_return_definition
@@ -108,18 +109,10 @@ class WorldCriticModel(nn.Module):
         self.config = config
         dim = config.dim_model
         self.obs_encoder = ObservationEncoder(config)
-        self.language = TextConditioner(config)
-        self.pos_embedding = nn.Embedding(config.n_obs_steps, dim)
-        nn.init.normal_(self.pos_embedding.weight, std=0.02)
-        layer = nn.TransformerEncoderLayer(
-            dim, config.n_heads, config.dim_feedforward, config.dropout, batch_first=True, norm_first=True
-        )
-        if config.trunk == "transformer":
-            self.trunk = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
-        else:  # frame_stack: the K latents side by side (missing frames zeroed) through an MLP
-            k = config.n_obs_steps
-            self.trunk = nn.Sequential(nn.Linear(k * dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
-        self.trunk_norm = nn.LayerNorm(dim)
+        # A VLA prefix already holds the instruction.
+        self.language = None if config.vision_encoder == "vla_prefix" else TextConditioner(config)
+        # transformer / frame_stack / hf_lm (lerobot_wcm.critic.trunk); hf_lm has no pos_embedding.
+        self.pos_embedding, self.trunk, self.trunk_norm = make_trunk(config)
         self.value_head = ValueHead(dim, config.value_hidden_dim, config.value_head, config.value_bins)
         self.world_head = WorldHead(
             dim, config.action_dim, config.action_hidden_dim, config.world_n_blocks, config.world_gate_bias_init
@@ -128,8 +121,8 @@ class WorldCriticModel(nn.Module):
 
     def encode(self, obs: dict[str, Tensor], tasks: list[str]) -> tuple[Tensor, Tensor]:
         """Frame latents z [B, T, D] and their language-conditioned version, frame by frame."""
-        z = self.obs_encoder(obs)
-        return z, self.language(z, tasks)
+        z = self.obs_encoder(obs, tasks)
+        return z, z if self.language is None else self.language(z, tasks)
 
     def trunk_windows(self, x: Tensor, valid: Tensor) -> Tensor:
         """h at the last position of every K-window of x [B, T, D]: [B, W, D]."""
@@ -140,13 +133,12 @@ class WorldCriticModel(nn.Module):
         if self.config.trunk == "frame_stack":
             h = self.trunk_norm(self.trunk((xw * vw[..., None]).flatten(1)))
             return h.view(b, t - k + 1, d)
-        positions = (vw.long().cumsum(1) - 1).clamp(min=0)
-        xw = xw + self.pos_embedding(positions)
+        if self.config.trunk == "hf_lm":  # the same positions and mask, inside HFLMTrunk
+            return self.trunk_norm(self.trunk(xw, vw)).view(b, t - k + 1, d)
+        xw = xw + self.pos_embedding(frame_positions(vw))
         # Causal attention over frames that exist; a padded query still sees itself so that no
         # row is fully masked (its output is never used in a loss or a value).
-        causal = torch.ones(k, k, dtype=torch.bool, device=x.device).tril()
-        eye = torch.eye(k, dtype=torch.bool, device=x.device)
-        allowed = causal & (vw[:, None, :] | eye)  # [B*W, K(query), K(key)]
+        allowed = allowed_attention(vw)  # [B*W, K(query), K(key)]
         attn_mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill(~allowed, float("-inf"))
         attn_mask = attn_mask.repeat_interleave(self.config.n_heads, dim=0)
         h = self.trunk_norm(self.trunk(xw, mask=attn_mask))[:, -1]
@@ -218,6 +210,8 @@ class WCMRewardModel(PreTrainedRewardModel):
             fill_config_from_dataset(config, dataset_meta)
         config.validate_features()
         self.model = WorldCriticModel(config)
+        if config.vision_encoder == "vla_prefix":
+            check_vla_fingerprint(config, self.model.obs_encoder.encoder.backbone)
         if dataset_meta is not None and config.latent_features:
             check_latent_cache(self.model.obs_encoder.encoder.backbone, dataset_meta)
         self._init_return_tables()
@@ -250,11 +244,13 @@ class WCMRewardModel(PreTrainedRewardModel):
         """Observations with a time axis [B, T, ...], the task strings, and the validity mask."""
         k = self.config.n_obs_steps
         obs: dict[str, Tensor] = {}
-        latents = self.config.latent_features or {}
-        for key in self.config.observation_keys:
-            shape = None  # the feature's own shape, from input_features
-            if key not in batch and latents.get(key) in batch:  # a latent-cache training batch
-                key, shape = latents[key], (self._latent_dim(),)
+        keys = self.config.observation_keys
+        latent_columns = list((self.config.latent_features or {}).values())
+        if self.model.obs_encoder.cached(batch):  # a latent-cache training batch: features, not images
+            keys = [*latent_columns, *[k for k in keys if k not in self.config.camera_keys]]
+        for key in keys:
+            # The feature's own shape (from input_features), or the frozen encoder's feature size.
+            shape = (self._latent_dim(),) if key in latent_columns else None
             if key not in batch:
                 raise KeyError(
                     f"Batch has no {key!r}; this critic reads {self.config.observation_keys}. "
@@ -288,8 +284,8 @@ class WCMRewardModel(PreTrainedRewardModel):
         return obs, list(tasks), valid
 
     def _latent_dim(self) -> int:
-        """Feature size of the frozen tower, i.e. of a cached-latent column `observation.latents.*`."""
-        return int(self.model.obs_encoder.encoder.backbone.feature_dim)
+        """Feature size of the frozen encoder, i.e. of a cached-latent column `observation.latents.*`."""
+        return int(self.model.obs_encoder.encoder.feature_dim)
 
     def window_returns(self, returns_t: Tensor, tasks: list[str], n_windows: int) -> Tensor:
         """Normalised returns G_{t+n}, n = 0..W-1, of the windows' last frames, from G_t alone.
@@ -375,6 +371,26 @@ class WCMRewardModel(PreTrainedRewardModel):
         """
         return self._run(batch, with_losses=False).value[:, 0]
 
+    @torch.no_grad()
+    def compute_value_distribution(
+        self, batch: dict[str, Any], quantiles: tuple[float, ...] = (0.1, 0.5, 0.9)
+    ) -> dict[str, Tensor]:
+        """V_t and how sure a categorical critic is of it, for the same frame t as compute_reward.
+
+        Returns `value` [B] (exactly compute_reward's), `entropy` [B] (nats of the distribution
+        over the `value_bins` bins, in [0, log(value_bins)]) and `quantiles` [B, len(quantiles)]
+        (support values, `ValueHead.quantiles`). Needs `value_head=categorical`.
+        """
+        head = self.model.value_head
+        head.check_categorical("compute_value_distribution")
+        out = self._run(batch, with_losses=False)
+        logits = head.outputs(out.h[:, 0])
+        return {
+            "value": out.value[:, 0],
+            "entropy": head.entropy(logits),
+            "quantiles": head.quantiles(logits, quantiles),
+        }
+
     def get_optim_params(self) -> Any:
         return [p for p in self.parameters() if p.requires_grad]
 
@@ -440,6 +456,21 @@ class WCMRewardModel(PreTrainedRewardModel):
         from lerobot_wcm.critic.hub import render_model_card
 
         return render_model_card(self.config, self.config.dataset_repo_id, self.config.repo_id)
+
+
+def check_vla_fingerprint(config: WCMConfig, prefix: Any) -> None:
+    """Record the VLA a new critic reads; refuse one that no longer gives the same features."""
+    if not prefix.frozen:
+        return  # a trained prefix's weights are in the critic's own checkpoint
+    fingerprint = prefix.fingerprint()
+    if config.vla_fingerprint is None:
+        config.vla_fingerprint = fingerprint
+    elif config.vla_fingerprint != fingerprint:
+        raise ValueError(
+            f"This critic was trained on the VLA prefix with fingerprint {config.vla_fingerprint[:12]}, but "
+            f"{config.vla_path!r} (revision {config.vla_revision}) now gives {fingerprint[:12]}: other weights or "
+            "preprocessing. Pin --reward_model.vla_revision to the one it was trained on, or retrain the critic."
+        )
 
 
 def fill_config_from_dataset(config: WCMConfig, dataset_meta: Any) -> None:

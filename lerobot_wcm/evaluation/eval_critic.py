@@ -9,12 +9,19 @@ dataset's fps) that draw the value curve under the camera frames. The dataset mu
 the critic's return definition (meta/wcm_returns.json), or MSE and TD error would compare two
 scales. The output is written atomically; an existing output dir is refused unless
 --overwrite=true, which replaces an earlier eval-critic output only once the new one is complete.
+
+A categorical critic (--reward_model.value_head=categorical) also reports how sure it is: the
+summary gains `uncertainty` (entropy by episode kind, how entropy tracks the error, coverage of
+the 10-90% interval: `metrics.uncertainty_metrics`), value_curves.png draws the 10-90% band
+around V, and value_distribution.json holds per frame the value, return, entropy (nats) and the
+10/50/90% quantiles of each episode. An mse critic's output has neither the key nor the file.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +89,30 @@ def check_replaceable(output_dir: Path, overwrite: bool) -> None:
         )
 
 
+def value_distribution_record(episodes, value_bins: int) -> dict:
+    """value_distribution.json: per episode and frame, V, G, the entropy and the quantiles."""
+    from lerobot_wcm.evaluation.metrics import VALUE_QUANTILES
+
+    names = [f"q{round(100 * q)}" for q in VALUE_QUANTILES]
+    return {
+        "value_bins": value_bins,
+        "entropy_max": math.log(value_bins),
+        "quantile_levels": list(VALUE_QUANTILES),
+        "episodes": [
+            {
+                "episode_index": e.episode_index,
+                "kind": e.kind,
+                "success": e.success,
+                "value": e.values,
+                "return": e.returns,
+                "entropy": e.entropy,
+                **{name: e.quantiles[:, i] for i, name in enumerate(names)},
+            }
+            for e in episodes
+        ],
+    }
+
+
 def evaluate_critic(cfg: EvalCriticConfig) -> dict:
     """Compute, write and return the summary; the plots go next to it."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -120,6 +151,9 @@ def evaluate_critic(cfg: EvalCriticConfig) -> dict:
     def write(work: Path) -> None:
         work.mkdir(parents=True)
         (work / "summary.json").write_text(json.dumps(summary, indent=2))
+        if episodes[0].entropy is not None:  # categorical critics only
+            record = value_distribution_record(episodes, critic.config.value_bins)
+            (work / "value_distribution.json").write_text(json.dumps(to_jsonable(record)))
         plots.plot_value_curves(episodes, work / "value_curves.png")
         plots.plot_kind_summary(episodes, work / "kind_summary.png")
         if cfg.videos and critic.config.camera_keys:
@@ -146,4 +180,8 @@ def main(argv: list[str] | None = None) -> None:
     summary = evaluate_critic(cfg)
     keys = ("mse", "spearman", "auroc_25", "auroc_50", "auroc_75", "auroc_last", "td_error")
     print("  ".join(f"{k}={summary[k]:.3f}" if summary[k] is not None else f"{k}=n/a" for k in keys))
+    if "uncertainty" in summary:
+        u = summary["uncertainty"]
+        keys = ("mean_entropy", "spearman_entropy_abs_error", "auroc_entropy_worst_quarter", "coverage_10_90")
+        print("  ".join(f"{k}={u[k]:.3f}" if u[k] is not None else f"{k}=n/a" for k in keys))
     print(f"Written to {cfg.output_dir}")

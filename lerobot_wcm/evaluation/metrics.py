@@ -3,6 +3,8 @@
 All values live in the normalised return space ([-1, 1]), so no normalisation constants are needed.
 Success-vs-failure AUROCs compare episodes at the same *absolute* step (DESIGN.md §5): successful
 episodes are shorter, so comparing at fractions of each episode's own length is confounded.
+A categorical critic's episodes also carry the per-frame entropy and quantiles of its value
+distribution, and `critic_metrics` then adds `uncertainty` (`uncertainty_metrics`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ import numpy as np
 
 # Quantiles of the median successful length at which the matched-step AUROC is reported.
 AUROC_QUANTILES = {"auroc_25": 0.25, "auroc_50": 0.5, "auroc_75": 0.75}
+# Levels of a categorical critic's value quantiles that evaluation keeps per frame: the 10-90%
+# band and the median (EpisodeValues.quantiles' columns, in this order).
+VALUE_QUANTILES = (0.1, 0.5, 0.9)
 
 
 @dataclass
@@ -26,6 +31,10 @@ class EpisodeValues:
     returns: np.ndarray  # target G_t, shape [T], same space
     success: bool
     kind: str | None = None  # one of EPISODE_KINDS, or None when unknown
+    # Categorical critics only (None for mse): entropy [T] of the value distribution in nats, and
+    # its quantiles [T, len(VALUE_QUANTILES)] at VALUE_QUANTILES.
+    entropy: np.ndarray | None = None
+    quantiles: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.values = np.asarray(self.values, dtype=np.float64).reshape(-1)
@@ -36,6 +45,17 @@ class EpisodeValues:
             )
         if len(self.values) == 0:
             raise ValueError(f"episode {self.episode_index} is empty")
+        if self.entropy is not None:
+            self.entropy = np.asarray(self.entropy, dtype=np.float64).reshape(-1)
+            if self.entropy.shape != self.values.shape:
+                raise ValueError(f"episode {self.episode_index}: entropy {self.entropy.shape} != values {self.values.shape}")
+        if self.quantiles is not None:
+            self.quantiles = np.asarray(self.quantiles, dtype=np.float64)
+            if self.quantiles.shape != (len(self.values), len(VALUE_QUANTILES)):
+                raise ValueError(
+                    f"episode {self.episode_index}: quantiles {self.quantiles.shape}, expected "
+                    f"{(len(self.values), len(VALUE_QUANTILES))} (one column per level of {VALUE_QUANTILES})"
+                )
 
     def __len__(self) -> int:
         return len(self.values)
@@ -165,7 +185,58 @@ def critic_metrics(episodes: list[EpisodeValues], gamma: float = 1.0) -> dict[st
         if len(ep) >= 2
     ]
     out["td_error"] = float(np.mean(np.concatenate(td))) if td else math.nan
+    # Only a categorical critic has a distribution: an mse critic's summary gets no new key.
+    if any(ep.entropy is not None or ep.quantiles is not None for ep in episodes):
+        out["uncertainty"] = uncertainty_metrics(episodes)
     return out
+
+
+def episode_group(ep: EpisodeValues) -> str:
+    """The episode's kind, or success/failure when its kind is unknown."""
+    if ep.kind is not None:
+        return ep.kind
+    return "success" if ep.success else "failure"
+
+
+def uncertainty_metrics(episodes: list[EpisodeValues]) -> dict[str, Any]:
+    """Does a categorical critic know when it is wrong? Needs every episode's entropy and quantiles.
+
+    Per frame t: H_t the entropy (nats, in [0, log(value_bins)]), e_t = |V_t - G_t| the error,
+    [q10_t, q90_t] the central 80% interval of the value distribution.
+
+    - mean_entropy, mean_entropy_by_kind: mean H_t over all frames / the frames of each kind
+      (`episode_group`).
+    - spearman_entropy_abs_error: Spearman of H_t and e_t over all frames; > 0 when the critic is
+      less sure where it is more wrong.
+    - auroc_entropy_worst_quarter: AUROC of H_t as a detector of the frames whose e_t is in the top
+      quarter (above the 75th percentile of e); 0.5 is chance, NaN when no frame is above it.
+    - episode_spearman_entropy_abs_error: the same Spearman over episodes, of their mean H and mean e.
+    - coverage_10_90: the fraction of frames with q10_t <= G_t <= q90_t (0.8 for a calibrated
+      distribution; lower is over-confident), and mean_width_10_90, the mean of q90_t - q10_t.
+    """
+    missing = [ep.episode_index for ep in episodes if ep.entropy is None or ep.quantiles is None]
+    if missing:
+        raise ValueError(f"episodes {missing[:10]} have no entropy or quantiles; evaluate them with the same critic")
+    h = np.concatenate([ep.entropy for ep in episodes])
+    err = np.abs(np.concatenate([ep.values - ep.returns for ep in episodes]))
+    g = np.concatenate([ep.returns for ep in episodes])
+    q = np.concatenate([ep.quantiles for ep in episodes])
+    lo, hi = q[:, VALUE_QUANTILES.index(0.1)], q[:, VALUE_QUANTILES.index(0.9)]
+    groups: dict[str, list[np.ndarray]] = {}
+    for ep in episodes:
+        groups.setdefault(episode_group(ep), []).append(ep.entropy)
+    return {
+        "mean_entropy": float(h.mean()),
+        "mean_entropy_by_kind": {k: float(np.concatenate(v).mean()) for k, v in sorted(groups.items())},
+        "spearman_entropy_abs_error": spearman(h, err),
+        "auroc_entropy_worst_quarter": auroc(h, err > np.quantile(err, 0.75)),
+        "episode_spearman_entropy_abs_error": spearman(
+            np.array([ep.entropy.mean() for ep in episodes]),
+            np.array([np.abs(ep.values - ep.returns).mean() for ep in episodes]),
+        ),
+        "coverage_10_90": float(np.mean((lo <= g) & (g <= hi))),
+        "mean_width_10_90": float(np.mean(hi - lo)),
+    }
 
 
 def to_jsonable(obj: Any) -> Any:

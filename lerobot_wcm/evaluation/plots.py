@@ -57,7 +57,8 @@ def _group(ep: EpisodeValues) -> str:
 
 
 def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episodes: int = 12) -> Path:
-    """Grid of per-episode curves: predicted V (solid) and target G (dashed) against step."""
+    """Grid of per-episode curves: predicted V (solid) and target G (dashed) against step; for a
+    categorical critic, the 10-90% band of its value distribution around V."""
     plt = pyplot()
     path = _prepare(path)
     shown = episodes[:max_episodes]
@@ -73,6 +74,8 @@ def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episo
         steps = np.arange(len(ep))
         ax.plot(steps, ep.returns, "--", color="gray", lw=1.2, label="target G")
         ax.plot(steps, ep.values, "-", color=color, lw=1.5, label="predicted V")
+        if ep.quantiles is not None:  # columns at VALUE_QUANTILES: 0.1, 0.5, 0.9
+            ax.fill_between(steps, ep.quantiles[:, 0], ep.quantiles[:, -1], color=color, alpha=0.25, lw=0, label="10–90%")
         ax.set_title(f"ep {ep.episode_index} | {ep.kind or '-'} | success={ep.success}", fontsize=8)
         ax.set_ylim(*ylim)
         ax.grid(alpha=0.3)

@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from lerobot_wcm.constants import ALL_EPISODE_KINDS, EPISODE_KIND_KEY, EPISODE_SUCCESS_KEY, RETURN_KEY
 from lerobot_wcm.critic.inputs import check_dataset_features
-from lerobot_wcm.evaluation.metrics import EpisodeValues
+from lerobot_wcm.evaluation.metrics import VALUE_QUANTILES, EpisodeValues
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -75,12 +75,15 @@ def episode_values(
     Each episode is read once and every frame encoded once: the episode goes through the critic
     as one sequence whose first K-1 frames are padding (masked exactly as LeRobot's episode-start
     padding is), in segments of `batch_size` windows. `tests/test_eval_critic.py` checks that
-    this equals the per-frame K-window computation.
+    this equals the per-frame K-window computation. A categorical critic's episodes also carry
+    each frame's entropy and VALUE_QUANTILES quantiles of its value distribution.
     """
     check_dataset_fits_critic(critic, dataset.meta.features)
     critic.eval()
     k = critic.config.n_obs_steps
     keys = critic.config.observation_keys
+    head = critic.model.value_head
+    categorical = head.kind == "categorical"
     has_kind = EPISODE_KIND_KEY in dataset.meta.features
     extra = [RETURN_KEY, EPISODE_SUCCESS_KEY, "task_index"] + ([EPISODE_KIND_KEY] if has_kind else [])
     tasks = {int(i): str(t) for t, i in zip(dataset.meta.tasks.index, dataset.meta.tasks["task_index"], strict=True)}
@@ -91,14 +94,19 @@ def episode_values(
         n = len(cols[RETURN_KEY])
         frames = {key: torch.cat([cols[key][:1].expand(k - 1, *cols[key].shape[1:]), cols[key]]) for key in keys}
         pad = torch.arange(n + k - 1) < k - 1
-        values = []
+        values, entropy, quantiles = [], [], []
         for s in range(0, n, batch_size):  # windows s..e-1 need padded frames s..e+k-2
             e = min(s + batch_size, n)
             # uint8 images are converted (and every frame checked) inside the critic: check_frames.
             batch = {key: x[None, s : e + k - 1] for key, x in frames.items()}
             batch |= {f"{key}_is_pad": pad[None, s : e + k - 1] for key in keys}
             batch["task"] = [tasks[int(cols["task_index"][0])]]
-            values.append(critic._run(preprocessor(batch), with_losses=False).value[0].float().cpu())
+            run = critic._run(preprocessor(batch), with_losses=False)
+            values.append(run.value[0].float().cpu())
+            if categorical:  # the same logits the value is the expectation of
+                logits = head.outputs(run.h[0])
+                entropy.append(head.entropy(logits).cpu())
+                quantiles.append(head.quantiles(logits, VALUE_QUANTILES).float().cpu())
         out.append(
             EpisodeValues(
                 episode_index=int(ep),
@@ -106,6 +114,8 @@ def episode_values(
                 returns=cols[RETURN_KEY].float().numpy().reshape(-1),
                 success=bool(cols[EPISODE_SUCCESS_KEY].reshape(-1)[0]),
                 kind=episode_kind_name(int(cols[EPISODE_KIND_KEY].reshape(-1)[0]), int(ep)) if has_kind else None,
+                entropy=torch.cat(entropy).numpy() if categorical else None,
+                quantiles=torch.cat(quantiles).numpy() if categorical else None,
             )
         )
     return out
