@@ -13,9 +13,10 @@
 The cached-latent vs image-input comparisons train the same chunked critic with a frozen
 pretrained-size tower (ViT-S/16 at 224 px, random weights: nothing can be downloaded here, and
 speed does not depend on the weights' values) once on the images and once on the copy written by
-`lerobot-wcm cache-latents`, and the same for the prefix of a tiny π0.5 (the test suite's, from
-tests/tiny_models.py: a real VLA's prefix does not fit a CPU benchmark; the ratio grows with the
-prefix's cost).
+`lerobot-wcm cache-latents`, and the same for the prefix of a small π0.5 (random weights, built with
+the test suite's shrinker in tests/tiny_models.py at 224 px, a 4-layer 192-d SigLIP and a 4-layer
+256-d Gemma: a real π0.5's prefix is about 100x that and does not fit a CPU benchmark; the ratio
+grows with the prefix's cost).
 """
 
 from __future__ import annotations
@@ -147,22 +148,23 @@ def make_cache(data: str, tower: str, out: Path) -> dict:
     return {"s": time.perf_counter() - start, "peak_mb": _peak_mb()}
 
 
-def _tiny_pi():
-    """The tiny π0 / π0.5 of the test suite (tests/tiny_models.py): LeRobot hard-codes the real
-    sizes, so each process that builds or loads one patches them first."""
+def _small_pi():
+    """The test suite's π0 / π0.5 shrinker (tests/tiny_models.py) at its `SMALL` size: LeRobot
+    hard-codes the real sizes, so each process that builds or loads one patches them first."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     import tiny_models
 
-    tiny_models.patch_tiny_pi()
+    tiny_models.patch_tiny_pi(tiny_models.SMALL_GEMMA, tiny_models.SMALL_SIGLIP)
     return tiny_models
 
 
-def make_tiny_vla(root: Path) -> str:
-    """A tiny π0.5 checkpoint with its processors (a VLA prefix of 64-d, 1 layer per tower)."""
-    tiny = _tiny_pi()
-    return str(tiny.save_tiny_pi_vla(root / "vla", "pi05", tiny.save_tiny_bpe_tokenizer(root / "tokenizer")))
+def make_small_vla(root: Path) -> str:
+    """A small π0.5 checkpoint with its processors (224 px, 4-layer 192-d SigLIP, 4-layer 256-d Gemma)."""
+    tiny = _small_pi()
+    tokenizer = tiny.save_tiny_bpe_tokenizer(root / "tokenizer")
+    return str(tiny.save_tiny_pi_vla(root / "vla", "pi05", tokenizer, image_resolution=[224, 224]))
 
 
 def make_vla_cache(data: str, vla: str, out: Path) -> dict:
@@ -170,14 +172,14 @@ def make_vla_cache(data: str, vla: str, out: Path) -> dict:
     from lerobot_wcm.data.dataset_io import DatasetSource
     from lerobot_wcm.data.latents import CacheLatentsConfig, cache_latents
 
-    _tiny_pi()
+    _small_pi()
     start = time.perf_counter()
     cache_latents(CacheLatentsConfig(DatasetSource("bench", data), out, vla_path=vla, batch_size=32))
     return {"s": time.perf_counter() - start, "peak_mb": _peak_mb()}
 
 
 def vla_train_rate(data: str, vla: str, steps: int) -> dict:
-    _tiny_pi()
+    _small_pi()
     return train_rate(data, 8, steps, 8, dict(vision_encoder="vla_prefix", vla_path=vla))
 
 
@@ -212,7 +214,8 @@ def report(raw: dict, modes: list[str]) -> dict:
               f"cache-latents itself took {raw['cache_latents']['s']:.0f} s once")
     if "train_vla_cached" in raw:
         ratios["train_vla_cached_vs_images"] = raw["train_vla_cached"]["windows_per_s"] / raw["train_vla_images"]["windows_per_s"]
-        print("\nTraining on a tiny π0.5 VLA prefix (frozen; 32 px, 64-d Gemma, 1 layer), chunked, batch 8 samples")
+        print("\nTraining on a small π0.5 VLA prefix (frozen; 224 px, 4-layer 192-d SigLIP, 4-layer 256-d Gemma), "
+              "chunked, batch 8 samples")
         rows(("train_vla_images", "train_vla_cached"), "8.1f")
         print(f"  cached prefix / live prefix: {ratios['train_vla_cached_vs_images']:.1f}x   (goal >= 10x); "
               f"cache-latents --vla_path took {raw['cache_vla_prefix']['s']:.0f} s once")
@@ -261,8 +264,8 @@ def main() -> None:
                 print(f"Training rate: {name} ...", flush=True)
                 raw[name] = isolated(train_rate, root, 8, steps, 8, frozen)
         if "vla" in args.only:
-            print("Tiny π0.5 VLA prefix: caching, then training on images vs on the cache ...", flush=True)
-            vla = isolated(make_tiny_vla, Path(tmp))
+            print("Small π0.5 VLA prefix: caching, then training on images vs on the cache ...", flush=True)
+            vla = isolated(make_small_vla, Path(tmp))
             raw["cache_vla_prefix"] = isolated(make_vla_cache, small, vla, Path(tmp) / "vla_latents")
             for name, root, steps in (("train_vla_images", small, cached_steps[0] * 2), ("train_vla_cached", str(Path(tmp) / "vla_latents"), cached_steps[1])):
                 print(f"Training rate: {name} ...", flush=True)

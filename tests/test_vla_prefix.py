@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -18,11 +17,8 @@ from lerobot_wcm.critic.streaming import StreamingCritic
 
 CAMERA = "observation.images.top"
 TESTS = Path(__file__).parent
-# SmolVLA's processor (SmolVLMProcessor) needs num2words, which LeRobot's smolvla extra installs.
-HAS_SMOLVLA = importlib.util.find_spec("num2words") is not None
-SMOLVLA = pytest.param(
-    "smolvla", marks=pytest.mark.skipif(not HAS_SMOLVLA, reason="SmolVLA needs num2words (lerobot[smolvla])")
-)
+# SmolVLA's processor (SmolVLMProcessor) needs num2words: the test extra installs lerobot[smolvla].
+SMOLVLA = "smolvla"
 
 
 @pytest.fixture(scope="module")
@@ -32,11 +28,10 @@ def smolvlm(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def vla(tiny_pi, tokenizer, tmp_path_factory, request) -> dict[str, Path]:
+def vla(tiny_pi, tokenizer, smolvlm, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("vla")
     paths = {t: save_tiny_pi_vla(root / t, t, tokenizer) for t in ("pi05", "pi0")}
-    if HAS_SMOLVLA:
-        paths["smolvla"] = save_tiny_smolvla_vla(root / "smolvla", request.getfixturevalue("smolvlm"))
+    paths["smolvla"] = save_tiny_smolvla_vla(root / "smolvla", smolvlm)
     return paths
 
 
@@ -117,7 +112,6 @@ def test_per_camera_pooling_and_bad_input(vla, labelled_meta, tmp_path):
         critic_on(labelled_meta, folder)
 
 
-@pytest.mark.skipif(not HAS_SMOLVLA, reason="SmolVLA needs num2words (lerobot[smolvla])")
 @pytest.mark.parametrize("special_tokens", [True, False])
 def test_smolvla_pools_only_its_image_and_language_tokens(smolvlm, tmp_path, special_tokens):
     """SmolVLA's prefix is, per camera, [<fake><global-img>] its image tokens [<fake>], then the

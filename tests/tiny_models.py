@@ -95,6 +95,14 @@ TINY_GEMMA = {
     "gemma_2b": dict(width=64, depth=1, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=8),
     "gemma_300m": dict(width=32, depth=1, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=8),
 }
+TINY_SIGLIP = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, patch_size=8)
+# A "small" π for benchmarks/speed.py: a prefix whose cost is not negligible on a CPU (224 px,
+# 196 image tokens, 4-layer 192-d SigLIP, 4-layer 256-d Gemma), still far below a real π0.5.
+SMALL_GEMMA = {
+    "gemma_2b": dict(width=256, depth=4, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=32),
+    "gemma_300m": dict(width=128, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=32),
+}
+SMALL_SIGLIP = dict(hidden_size=192, intermediate_size=768, num_hidden_layers=4, num_attention_heads=3, patch_size=16)
 # Flags that make a π0 / π0.5 config tiny and fast on a CPU (the model sizes come from the patch).
 TINY_PI_FLAGS = {
     "image_resolution": [TINY_PI_IMAGE_SIZE, TINY_PI_IMAGE_SIZE],
@@ -108,27 +116,28 @@ TINY_PI_FLAGS = {
 }
 
 
-def _tiny_gemma_config(module):
+def _tiny_gemma_config(module, gemma: dict):
     def get_gemma_config(variant: str):
-        return module.GemmaConfig(**TINY_GEMMA[variant])
+        return module.GemmaConfig(**gemma[variant])
 
     return get_gemma_config
 
 
-def _tiny_paligemma(stock):
+def _tiny_paligemma(stock, siglip: dict):
     def build(config):
         vision = config.vision_config
-        vision.hidden_size, vision.intermediate_size = 32, 64
-        vision.num_hidden_layers, vision.num_attention_heads, vision.patch_size = 1, 2, 8
+        for name, value in siglip.items():
+            setattr(vision, name, value)
         vision.projection_dim = config.text_config.hidden_size  # the projector feeds the VLM width
         return stock(config=config)
 
     return build
 
 
-def patch_tiny_pi() -> list:
+def patch_tiny_pi(gemma: dict = TINY_GEMMA, siglip: dict = TINY_SIGLIP) -> list:
     """Shrink every π0 / π0.5 built afterwards to a few M parameters (most in the 257k-token
-    embeddings); returns the started patchers so that a caller can stop them."""
+    embeddings; `SMALL_GEMMA` / `SMALL_SIGLIP` for a bigger one); returns the started patchers so
+    that a caller can stop them."""
     import importlib
     from unittest import mock
 
@@ -136,11 +145,11 @@ def patch_tiny_pi() -> list:
     for name in PI_MODELING_MODULES:
         module = importlib.import_module(name)
         patchers += [
-            mock.patch.object(module, "get_gemma_config", _tiny_gemma_config(module)),
+            mock.patch.object(module, "get_gemma_config", _tiny_gemma_config(module, gemma)),
             mock.patch.object(
                 module,
                 "PaliGemmaForConditionalGenerationWithPiGemma",
-                _tiny_paligemma(module.PaliGemmaForConditionalGenerationWithPiGemma),
+                _tiny_paligemma(module.PaliGemmaForConditionalGenerationWithPiGemma, siglip),
             ),
         ]
     for p in patchers:
@@ -169,7 +178,7 @@ def save_tiny_bpe_tokenizer(path: Path) -> Path:
     return path
 
 
-def save_tiny_pi_vla(path: Path, policy_type: str, tokenizer: Path, seed: int = 0) -> Path:
+def save_tiny_pi_vla(path: Path, policy_type: str, tokenizer: Path, seed: int = 0, **flags) -> Path:
     """A stock tiny π0 / π0.5 checkpoint with its processors, as lerobot-train saves a policy, for
     the toy dataset's features (one 32 px camera, 2-d state and action). Build and load it under
     patch_tiny_pi()."""
@@ -190,7 +199,9 @@ def save_tiny_pi_vla(path: Path, policy_type: str, tokenizer: Path, seed: int = 
         "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, TINY_PI_IMAGE_SIZE, TINY_PI_IMAGE_SIZE)),
         "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
     }
-    config = config_cls(**TINY_PI_FLAGS, input_features=features, output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))})
+    config = config_cls(
+        **{**TINY_PI_FLAGS, **flags}, input_features=features, output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))}
+    )
     torch.manual_seed(seed)
     policy_cls(config).save_pretrained(path)
     # Stats of the toy data's range: state and action in [-1, 1].

@@ -42,14 +42,14 @@ class WCMConfig(RewardModelConfig):
     # --- Observation encoder (each frame on its own -> z in R^dim_model) ---
     # "cnn" or "vit": small encoders trained from scratch (fast on a CPU); "hf": any Hugging Face
     # vision tower (ViT, DINOv2, SigLIP, CLIP) loaded with from_pretrained; "vla_prefix": a LeRobot
-    # π0 / π0.5 policy's own prefix (its image and language tokens through its VLM, with its own
+    # π0 / π0.5 / SmolVLA policy's own prefix (its image and language tokens through its VLM, with its own
     # preprocessing), the features the on-policy critic reads.
     vision_encoder: str = "cnn"
     # Hub id or local path of the tower, for vision_encoder="hf".
     vision_pretrained_name: str | None = None
     # None: frozen for "vla_prefix", trained for every other encoder.
     freeze_vision_encoder: bool | None = None
-    # For vision_encoder="vla_prefix": the π0 / π0.5 checkpoint (Hub id or folder) and revision.
+    # For vision_encoder="vla_prefix": the π0 / π0.5 / SmolVLA checkpoint (Hub id or folder) and revision.
     # In this mode the instruction reaches the critic inside the prefix (no text conditioner), and
     # so does the state where the policy reads it (π0.5's prompt), unnormalised by the critic.
     vla_path: str | None = None
@@ -161,7 +161,7 @@ class WCMConfig(RewardModelConfig):
             self.freeze_vision_encoder = self.vision_encoder == "vla_prefix"
         if self.vision_encoder == "vla_prefix":
             if not self.vla_path:
-                raise ValueError("vision_encoder='vla_prefix' needs --reward_model.vla_path=<π0 / π0.5 checkpoint: hub id or path>")
+                raise ValueError("vision_encoder='vla_prefix' needs --reward_model.vla_path=<π0 / π0.5 / SmolVLA checkpoint: hub id or path>")
             if self.vla_pooling not in VLA_POOLINGS:
                 raise ValueError(f"vla_pooling must be one of {VLA_POOLINGS}, got {self.vla_pooling!r}")
             # The instruction is inside the prefix, and the policy normalises the state it reads itself.

@@ -1,7 +1,7 @@
 """Observation encoders: each frame on its own -> a latent z in R^dim_model.
 
 Three kinds sit behind one interface (`forward(images [N, C, H, W] in [0, 1]) -> [N, dim]`): a
-small CNN or ViT trained from scratch, and any Hugging Face vision tower. The π0 / π0.5 prefix
+small CNN or ViT trained from scratch, and any Hugging Face vision tower. The π0 / π0.5 / SmolVLA prefix
 (`lerobot_wcm.critic.vla_prefix`) reads a whole frame (cameras, instruction, state) at once.
 `ObservationEncoder` fuses the cameras (with a per-camera embedding) and adds the projected state.
 """

@@ -1,7 +1,7 @@
 """The World Critic Model and its LeRobot reward-model wrapper.
 
 WCM reads the last K frames o_{t-K+1..t} and the instruction. Each frame is encoded on its own
-(z) and conditioned on the instruction; a causal transformer trunk over the K-window gives h, and
+(z) and conditioned on the instruction; a causal trunk over the K-window (`critic/trunk.py`) gives h, and
 the value head reads h at the window's last position only, so V never depends on the action. The
 world head predicts the next latent from h and the action as a gated-FiLM residual,
 z_{t+1} = z_t + Δ(h_t, a_t).

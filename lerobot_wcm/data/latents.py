@@ -48,7 +48,7 @@ class CacheLatentsConfig(HubFlags):
     # Where the copy is written (must not exist).
     output_dir: Path
     # The frozen encoder, one of: a vision tower (Hub id or local path; the critic's
-    # vision_pretrained_name) or a π0 / π0.5 checkpoint whose prefix is encoded (the critic's vla_path).
+    # vision_pretrained_name) or a π0 / π0.5 / SmolVLA checkpoint whose prefix is encoded (the critic's vla_path).
     vision_pretrained_name: str | None = None
     vla_path: str | None = None
     vla_revision: str | None = None
@@ -142,7 +142,7 @@ def cache_latents(cfg: CacheLatentsConfig) -> Path:
 def _frozen_encoder(cfg: CacheLatentsConfig, cameras: list[str]) -> tuple[Any, dict]:
     """The frozen encoder named by the flags, and the start of its record (kind, name, columns)."""
     if (cfg.vision_pretrained_name is None) == (cfg.vla_path is None):
-        raise ValueError("Name exactly one frozen encoder: --vision_pretrained_name=<vision tower> or --vla_path=<π0 / π0.5>.")
+        raise ValueError("Name exactly one frozen encoder: --vision_pretrained_name=<vision tower> or --vla_path=<π0 / π0.5 / SmolVLA>.")
     if cfg.vla_path is not None:
         from lerobot_wcm.critic.vla_prefix import VLAPrefix
 
