@@ -117,7 +117,7 @@ def test_smolvla_pools_only_its_image_and_language_tokens(smolvlm, tmp_path, spe
     """SmolVLA's prefix is, per camera, [<fake><global-img>] its image tokens [<fake>], then the
     language, the state token and padding to prefix_length. `mean` averages the valid image and
     language tokens only; `per_camera` each camera's own image tokens, in the critic's order."""
-    from lerobot_wcm.critic.vla_prefix import VLAPrefix
+    from lerobot_wcm.critic.vla_prefix import VLAPrefix, prefix_pass
 
     wrist = "observation.images.wrist"
     path = save_tiny_smolvla_vla(
@@ -134,7 +134,7 @@ def test_smolvla_pools_only_its_image_and_language_tokens(smolvlm, tmp_path, spe
     # The VLM output over the whole prefix, and its layout from the tiny config alone: 16 patches
     # pixel-shuffled (scale 2) to 4 tokens per image.
     batch = mean.preprocessor({**obs, "task": tasks})
-    out = mean._prefix(batch)[0].float()
+    out = prefix_pass(mean.policy, batch)[0].float()
     lang_mask = batch["observation.language.attention_mask"].bool()
     assert not lang_mask.all()
     start, n_img, end = (2, 4, 1) if special_tokens else (0, 4, 0)
@@ -157,7 +157,7 @@ def test_smolvla_pools_only_its_image_and_language_tokens(smolvlm, tmp_path, spe
     # The state reaches the prefix (its token's output moves) but not the pooled tokens, which do
     # not attend to it. (Padded tokens attend to everything and move: they are not pooled.)
     moved = {**obs, "observation.state": -obs["observation.state"]}
-    out_moved = mean._prefix(mean.preprocessor({**moved, "task": tasks}))[0].float()
+    out_moved = prefix_pass(mean.policy, mean.preprocessor({**moved, "task": tasks}))[0].float()
     assert not torch.allclose(out_moved[:, state], out[:, state])
     torch.testing.assert_close(out_moved[keep], out[keep])
     torch.testing.assert_close(mean(moved, tasks), mean(obs, tasks))

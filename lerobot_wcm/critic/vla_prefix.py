@@ -54,6 +54,69 @@ def load_vla(path: str, revision: str | None = None) -> Any:
     return get_policy_class(config.type).from_pretrained(path, config=config, revision=revision)
 
 
+def mean_pool(out: Tensor, valid: Tensor) -> Tensor:
+    """The mean of the prefix output [N, S, D] over its valid tokens [N, S]: [N, D]."""
+    weight = valid.to(out.dtype).unsqueeze(-1)
+    return (out * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+
+
+def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) -> tuple[Tensor, Tensor, list, Any]:
+    """The policy's own prefix pass (as its sample_actions runs it, which LeRobot 0.6.1 keeps inline
+    under no_grad), on a batch its preprocessor made: the VLM output [N, S, D], the mask [N, S] of
+    the valid image and language tokens, each image's span of image tokens (in the policy's camera
+    order) and, with `use_cache`, the KV cache its denoise_step reads. The one place that knows each
+    type's prefix layout; the critic's encoder and the on-policy adapters both call it."""
+    from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+
+    model = policy.model
+    device = next(policy.parameters()).device
+    tokens = batch[OBS_LANGUAGE_TOKENS].to(device)
+    masks = batch[OBS_LANGUAGE_ATTENTION_MASK].to(device)
+    if isinstance(policy.config, SmolVLAConfig):
+        # The policy's own state preparation (Aloha's): it works in place, on a copy here.
+        batch = policy._prepare_batch({**batch, OBS_STATE: batch[OBS_STATE].clone()})  # noqa: SLF001
+        images, img_masks = policy.prepare_images(batch)
+        embs, pad, att = model.embed_prefix(images, img_masks, tokens, masks, state=policy.prepare_state(batch))
+        # use_cache=True as in sample_actions: every layer self-attends over the prefix (without
+        # the cache the cross-attention layers would want the expert's input).
+        (out, _), past_key_values = model.vlm_with_expert.forward(
+            attention_mask=make_att_2d_masks(pad, att),
+            position_ids=torch.cumsum(pad, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=True,
+        )
+        # Layout: per image [start tokens] image tokens [end tokens], the language, then the
+        # state, the first token of a later attention block (att 1), then padding.
+        lang_end = int(att[0].int().argmax())
+        lang_start = lang_end - tokens.shape[1]
+        special = model.add_image_special_tokens
+        start = len(model.global_image_start_token) if special else 0
+        end = len(model.image_end_token) if special else 0
+        per_image = lang_start // len(images)
+        spans = [(i * per_image + start, (i + 1) * per_image - end) for i in range(len(images))]
+        valid = torch.zeros_like(pad)
+        for a, b in [*spans, (lang_start, lang_end)]:
+            valid[:, a:b] = pad[:, a:b]
+        return out, valid, spans, past_key_values if use_cache else None
+    images, img_masks = policy._preprocess_images(batch)  # noqa: SLF001  the policy's own resize-with-pad
+    embs, pad, att = model.embed_prefix(images, img_masks, tokens, masks)
+    mask_4d = prepare_attention_masks_4d(make_att_2d_masks(pad, att))
+    # As the policy's own prefix pass does (sample_actions): the 4D mask needs eager attention.
+    model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
+    (out, _), past_key_values = model.paligemma_with_expert.forward(
+        attention_mask=mask_4d,
+        position_ids=torch.cumsum(pad, dim=1) - 1,
+        past_key_values=None,
+        inputs_embeds=[embs, None],
+        use_cache=use_cache,
+    )
+    per_image = (embs.shape[1] - tokens.shape[1]) // len(images)  # images come first, then language
+    return out, pad, [(i * per_image, (i + 1) * per_image) for i in range(len(images))], past_key_values
+
+
 class VLAPrefix(nn.Module):
     """Frames (raw observations [N, ...], images in [0, 1]) and their instructions -> the VLM
     prefix output pooled to [N, n_tokens, feature_dim]: one token (`mean`: over every valid image
@@ -116,65 +179,11 @@ class VLAPrefix(nn.Module):
         device = next(self.policy.parameters()).device
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
             batch = self.preprocessor({**{k: v.to(device) for k, v in frames.items()}, "task": list(tasks)})
-            out, valid, spans = self._prefix(batch)
+            out, valid, spans, _ = prefix_pass(self.policy, batch)
         out = out.float()
         if self.pooling == "mean":
-            weight = valid.to(out.dtype).unsqueeze(-1)
-            return ((out * weight).sum(1) / weight.sum(1).clamp(min=1.0)).unsqueeze(1)
+            return mean_pool(out, valid).unsqueeze(1)
         return torch.stack([out[:, spans[i][0] : spans[i][1]].mean(1) for i in self.token_of_camera], dim=1)
-
-    def _prefix(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, list[tuple[int, int]]]:
-        """The policy's own prefix pass (as its sample_actions runs it): the VLM output [N, S, D],
-        the mask [N, S] of the valid image and language tokens, and each image's span of image
-        tokens, in the policy's camera order. The one place that knows each type's prefix layout."""
-        from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
-        from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
-
-        policy, model = self.policy, self.policy.model
-        device = next(policy.parameters()).device
-        tokens = batch[OBS_LANGUAGE_TOKENS].to(device)
-        masks = batch[OBS_LANGUAGE_ATTENTION_MASK].to(device)
-        if self.smolvla:
-            # The policy's own state preparation (Aloha's): it works in place, on a copy here.
-            batch = policy._prepare_batch({**batch, OBS_STATE: batch[OBS_STATE].clone()})
-            images, img_masks = policy.prepare_images(batch)
-            embs, pad, att = model.embed_prefix(images, img_masks, tokens, masks, state=policy.prepare_state(batch))
-            # use_cache=True as in sample_actions: every layer self-attends over the prefix (the
-            # cache is dropped; without it the cross-attention layers would want the expert's input).
-            (out, _), _ = model.vlm_with_expert.forward(
-                attention_mask=make_att_2d_masks(pad, att),
-                position_ids=torch.cumsum(pad, dim=1) - 1,
-                past_key_values=None,
-                inputs_embeds=[embs, None],
-                use_cache=True,
-            )
-            # Layout: per image [start tokens] image tokens [end tokens], the language, then the
-            # state, the first token of a later attention block (att 1), then padding.
-            lang_end = int(att[0].int().argmax())
-            lang_start = lang_end - tokens.shape[1]
-            special = model.add_image_special_tokens
-            start = len(model.global_image_start_token) if special else 0
-            end = len(model.image_end_token) if special else 0
-            per_image = lang_start // len(images)
-            spans = [(i * per_image + start, (i + 1) * per_image - end) for i in range(len(images))]
-            valid = torch.zeros_like(pad)
-            for a, b in [*spans, (lang_start, lang_end)]:
-                valid[:, a:b] = pad[:, a:b]
-            return out, valid, spans
-        images, img_masks = policy._preprocess_images(batch)  # noqa: SLF001  the policy's own resize-with-pad
-        embs, pad, att = model.embed_prefix(images, img_masks, tokens, masks)
-        mask_4d = prepare_attention_masks_4d(make_att_2d_masks(pad, att))
-        # As the policy's own prefix pass does (sample_actions): the 4D mask needs eager attention.
-        model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
-        (out, _), _ = model.paligemma_with_expert.forward(
-            attention_mask=mask_4d,
-            position_ids=torch.cumsum(pad, dim=1) - 1,
-            past_key_values=None,
-            inputs_embeds=[embs, None],
-            use_cache=False,
-        )
-        per_image = (embs.shape[1] - tokens.shape[1]) // len(images)  # images come first, then language
-        return out, pad, [(i * per_image, (i + 1) * per_image) for i in range(len(images))]
 
     def fingerprint(self) -> str:
         """SHA-256 of everything that determines the features: the policy's weights, its
