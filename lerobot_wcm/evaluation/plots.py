@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from lerobot_wcm.constants import EPISODE_KINDS
+from lerobot_wcm.evaluation.metrics import episode_group
 
 if TYPE_CHECKING:
     from lerobot_wcm.evaluation.metrics import EpisodeValues
@@ -49,13 +50,6 @@ def _ylim(*arrays: np.ndarray) -> tuple[float, float]:
     return lo, hi
 
 
-def _group(ep: EpisodeValues) -> str:
-    """Kind of an episode, falling back to success/failure when the kind is unknown."""
-    if ep.kind is not None:
-        return ep.kind
-    return "success" if ep.success else "failure"
-
-
 def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episodes: int = 12) -> Path:
     """Grid of per-episode curves: predicted V (solid) and target G (dashed) against step; for a
     categorical critic, the 10-90% band of its value distribution around V."""
@@ -70,7 +64,7 @@ def plot_value_curves(episodes: list[EpisodeValues], path: str | Path, max_episo
         ax.axis("off")
     ylim = _ylim(*(e.values for e in shown), *(e.returns for e in shown)) if shown else (-1.1, 1.1)
     for ax, ep in zip(axes.flat, shown):
-        color = KIND_COLORS.get(_group(ep), "tab:blue")
+        color = KIND_COLORS.get(episode_group(ep), "tab:blue")
         steps = np.arange(len(ep))
         ax.plot(steps, ep.returns, "--", color="gray", lw=1.2, label="target G")
         ax.plot(steps, ep.values, "-", color=color, lw=1.5, label="predicted V")
@@ -95,7 +89,7 @@ def plot_kind_summary(episodes: list[EpisodeValues], path: str | Path) -> Path:
     path = _prepare(path)
     groups: dict[str, list[np.ndarray]] = {}
     for ep in episodes:
-        groups.setdefault(_group(ep), []).append(ep.values)
+        groups.setdefault(episode_group(ep), []).append(ep.values)
     # Known kinds first in their canonical order, then anything else.
     order = [k for k in (*EPISODE_KINDS, "failure") if k in groups] + sorted(
         k for k in groups if k not in EPISODE_KINDS and k != "failure"
