@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recipe": ("lerobot_wcm.rl.recipe", "run a recipe (recipes/*.toml): critic, advantages, policy updates, rollouts"),
     "collect-rollouts": ("lerobot_wcm.rl.rollouts", "run a LeRobot policy in MetaWorld: success rates and a rollouts dataset"),
     "push-dataset": ("lerobot_wcm.data.hub", "publish a dataset a lerobot-wcm tool wrote on the Hub, with its card"),
+    "train-onpolicy": ("lerobot_wcm.rl.onpolicy.train", "PPO / Flow-SDE on a LeRobot sim env with a WCM or MLP critic"),
 }
 
 

@@ -1,0 +1,633 @@
+"""`lerobot-wcm train-onpolicy`: PPO (Gaussian ACT, Flow-SDE π0 / π0.5) with a WCM or MLP critic on
+LeRobot's simulation envs.
+
+    lerobot-wcm train-onpolicy --policy.path=PATH --env.type=metaworld --env.task=metaworld-reach-v3 \\
+        --critic.type=wcm --num_envs=8 --rollout_steps=20 --iterations=100 --output_dir=outputs/ppo
+
+**Envs** come from ``lerobot.envs.factory.make_env`` (any ``--env.type``). The trainer takes the env
+factories of the vector env it returns and rebuilds it (Sync, or Async with ``--use_async_envs``)
+with ``AutoresetMode.SAME_STEP``, so that a truncated episode's real final observation arrives in
+``infos["final_obs"]`` for bootstrapping. It does not use the eval path's ``FreezeAfterEpisodeEnd``
+(lerobot's ``_LazyAsyncVectorEnv`` adds it): each sub-env is wrapped in :class:`ChunkGate` instead,
+which holds an env whose episode ended mid-chunk (NaN action rows) until the next decision, and
+optionally in gymnasium's ``TimeLimit`` (``--max_episode_steps``). Observations go through what
+``lerobot-eval`` runs: ``preprocess_observation``, the task string (``task_description``), the env
+preprocessor (``make_env_pre_post_processors``), then the policy's preprocessor; action chunks go
+through the policy's postprocessor and the env postprocessor.
+
+**Reward** is sparse: +1 at the first success of an episode (``info["is_success"]``, or
+``final_info`` at an episode end), 0 otherwise; the env's own (shaped) reward is not used.
+
+**One PPO step is one decision**: the policy samples a chunk, the env executes its first
+``executed_steps`` actions (stopping that env's chunk at an episode end), and the rewards are summed.
+GAE (γ, λ) per decision, then ``update_epochs`` × minibatches (over envs) of the clipped /
+dual-clipped policy loss and the critic's loss (clipped Huber + WCM's prediction loss), each with its
+own AdamW and grad clipping.
+
+**Critic features**: the adapter's (π's VLM prefix mean). ACT gives none, so the critic then reads the
+flattened preprocessed (normalised) ``observation.state`` and ``observation.environment_state`` of the
+decision (``--critic.features=state``); a policy with neither is refused.
+
+**Outputs** under ``output_dir/checkpoints/last/`` (and ``checkpoints/<iteration>/``):
+``pretrained_model/`` (``policy.save_pretrained`` + its processors: ``--policy.path`` and
+``lerobot-eval`` load it), ``critic/`` (``model.safetensors`` + ``config.json``, loaded by
+:func:`load_onpolicy_critic`), ``adapter.safetensors`` (the Gaussian ``log_std``) and
+``training_state/`` (``train_state.json`` with the iteration, optimiser states). Logs: Python logging,
+tqdm, and ``output_dir/logs.jsonl`` (one line of stats per iteration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.envs.configs import EnvConfig
+from torch import Tensor
+
+from lerobot_wcm.rl.onpolicy import ppo
+from lerobot_wcm.rl.onpolicy.critics import CRITIC_TYPES, OnPolicyCritic, make_critic
+from lerobot_wcm.rl.onpolicy.gae import gae
+from lerobot_wcm.rl.onpolicy.policies import PolicyAdapter, RolloutSample, make_adapter
+
+logger = logging.getLogger(__name__)
+
+ACTION = "action"
+STATE_KEYS = ("observation.state", "observation.environment_state")
+CRITIC_WEIGHTS, CRITIC_CONFIG = "model.safetensors", "config.json"
+
+
+@dataclass
+class PolicyFlags:
+    # A LeRobot policy checkpoint (pretrained_model dir or a lerobot-train output dir).
+    path: str | None = None
+    lr: float = 1e-5
+    # Actions of each chunk the env executes (default: the policy's n_action_steps).
+    executed_steps: int | None = None
+    # Gaussian (ACT) adapters: the initial std in normalised action units.
+    init_std: float = 0.5
+    # Flow-SDE (π0 / π0.5) adapters: noise level and denoising steps (default the policy's).
+    noise_level: float = 0.5
+    num_steps: int | None = None
+
+
+@dataclass
+class CriticFlags:
+    type: str = "wcm"
+    # A critic checkpoint this trainer wrote (checkpoints/last/critic) to start from.
+    path: str | None = None
+    lr: float = 1e-4
+    # "auto": the adapter's features, else the decision's state ("state").
+    features: str = "auto"
+    # wcm: decisions per window (K), model size, prediction loss weight (0: the λ=0 ablation).
+    history: int = 3
+    dim: int = 128
+    n_heads: int = 4
+    n_layers: int = 2
+    lambda_pred: float = 0.4
+    # mlp: hidden sizes (RLinf's value head).
+    hidden_sizes: list[int] = field(default_factory=lambda: [512, 128])
+
+
+@dataclass
+class TrainOnPolicyConfig:
+    env: EnvConfig | None = None  # a draccus choice: --env.type=metaworld|pusht|libero|...
+    policy: PolicyFlags = field(default_factory=PolicyFlags)
+    critic: CriticFlags = field(default_factory=CriticFlags)
+    output_dir: Path | None = None
+    num_envs: int = 8
+    use_async_envs: bool = False
+    # An extra time limit per episode in env steps (gymnasium TimeLimit); None keeps the env's own.
+    max_episode_steps: int | None = None
+    iterations: int = 100
+    # Decisions per env per iteration.
+    rollout_steps: int = 20
+    update_epochs: int = 4
+    # Minibatches per epoch, split over envs (each minibatch: all decisions of num_envs/num_minibatches envs).
+    num_minibatches: int = 1
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    dual_clip: float | None = 3.0
+    value_clip: float | None = 0.2
+    huber_delta: float = 10.0
+    grad_clip: float = 1.0
+    entropy_coef: float = 0.0
+    seed: int = 0
+    device: str | None = None
+    # Save checkpoints/<iteration> every save_freq iterations (checkpoints/last always); 0: last only.
+    save_freq: int = 0
+
+
+def validate(cfg: TrainOnPolicyConfig) -> None:
+    if cfg.env is None:
+        raise ValueError("--env.type is required (e.g. --env.type=metaworld --env.task=metaworld-reach-v3)")
+    if not cfg.policy.path:
+        raise ValueError("--policy.path is required (a LeRobot policy checkpoint)")
+    if cfg.critic.type not in CRITIC_TYPES:
+        raise ValueError(f"--critic.type must be one of {CRITIC_TYPES}, got {cfg.critic.type!r}")
+    if cfg.critic.features not in ("auto", "state"):
+        raise ValueError(f"--critic.features must be 'auto' or 'state', got {cfg.critic.features!r}")
+    for name in ("num_envs", "iterations", "rollout_steps", "update_epochs", "num_minibatches"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.num_minibatches > cfg.num_envs:
+        raise ValueError(
+            f"--num_minibatches={cfg.num_minibatches} > --num_envs={cfg.num_envs}: minibatches split envs"
+        )
+
+
+# ------------------------------------------------------------------------------------------ envs
+
+
+def _chunk_gate_cls():
+    import gymnasium as gym
+
+    class ChunkGate(gym.Wrapper):
+        """Holds a sub-env for the rest of a chunk after its episode ended: a step with an all-NaN
+        action returns the cached observation (the next episode's first, after the vector env's
+        SAME_STEP autoreset) with reward 0 and no simulator work."""
+
+        def __init__(self, env):
+            super().__init__(env)
+            self._obs = None
+
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            self._obs = obs
+            return obs, info
+
+        def step(self, action):
+            if np.isnan(np.asarray(action, dtype=np.float64)).all():
+                return self._obs, 0.0, False, False, {}
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self._obs = obs
+            return obs, reward, terminated, truncated, info
+
+    return ChunkGate
+
+
+def make_vector_env(
+    env_cfg: Any, num_envs: int, use_async: bool = False, max_episode_steps: int | None = None
+):
+    """The env of ``make_env(env_cfg)`` (first suite, first task) rebuilt with SAME_STEP autoreset,
+    each sub-env in :class:`ChunkGate` (and ``TimeLimit`` when ``max_episode_steps``)."""
+    import gymnasium as gym
+    from lerobot.envs.factory import make_env
+
+    envs = make_env(env_cfg, n_envs=num_envs, use_async_envs=False)
+    suite = next(iter(envs.values()))
+    vec = next(iter(suite.values()))
+    if len(envs) > 1 or len(suite) > 1:
+        logger.warning("The env config makes several suites/tasks; training on the first one only.")
+    fns = getattr(vec, "env_fns", None) or getattr(vec, "_env_fns", None)
+    if fns is None:
+        raise ValueError(f"Cannot read the env factories of {type(vec).__name__} to rebuild it for PPO")
+    for other in suite.values():
+        other.close()
+    gate = _chunk_gate_cls()
+
+    def wrap(fn):
+        def build():
+            env = fn()
+            if max_episode_steps is not None:
+                env = gym.wrappers.TimeLimit(env, max_episode_steps)
+            return gate(env)
+
+        return build
+
+    cls = gym.vector.AsyncVectorEnv if use_async and num_envs > 1 else gym.vector.SyncVectorEnv
+    return cls([wrap(fn) for fn in fns], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def _task_strings(vec, n: int) -> list[str]:
+    for attr in ("task_description", "task"):
+        try:
+            return [str(t) for t in vec.call(attr)]
+        except (AttributeError, NotImplementedError):
+            continue
+    return [""] * n
+
+
+class Pipeline:
+    """Env observation → the policy's preprocessed batch; normalised chunk → env actions (as lerobot-eval)."""
+
+    def __init__(self, pre, post, env_pre, env_post, tasks: list[str]):
+        self.pre, self.post, self.env_pre, self.env_post, self.tasks = pre, post, env_pre, env_post, tasks
+
+    def batch(self, obs: dict[str, Any], rows: list[int] | None = None) -> dict[str, Any]:
+        from lerobot.envs.utils import preprocess_observation
+
+        observation = preprocess_observation(obs)
+        tasks = self.tasks if rows is None else [self.tasks[i] for i in rows]
+        observation["task"] = list(tasks)
+        return self.pre(self.env_pre(observation))
+
+    def actions(self, chunk: Tensor) -> np.ndarray:
+        n, c, a = chunk.shape
+        action = self.post(chunk.reshape(n * c, a))
+        action = self.env_post({ACTION: action})[ACTION]
+        return action.reshape(n, c, -1).detach().cpu().numpy()
+
+
+def _stack_obs(items: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in items[0]:
+        if isinstance(items[0][key], dict):
+            out[key] = _stack_obs([x[key] for x in items])
+        else:
+            out[key] = np.stack([np.asarray(x[key]) for x in items])
+    return out
+
+
+# ----------------------------------------------------------------------------------------- batches
+
+
+def _select(batch: dict[str, Any], idx: Tensor) -> dict[str, Any]:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, Tensor) and v.dim() > 0:
+            out[k] = v[idx.to(v.device)]
+        elif isinstance(v, list | tuple):
+            out[k] = [v[i] for i in idx.tolist()]
+        else:
+            out[k] = v
+    return out
+
+
+def _cat(batches: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for k, v in batches[0].items():
+        if isinstance(v, Tensor) and v.dim() > 0:
+            out[k] = torch.cat([b[k] for b in batches])
+        elif isinstance(v, list | tuple):
+            out[k] = [x for b in batches for x in b[k]]
+        else:
+            out[k] = v
+    return out
+
+
+def state_features(batch: dict[str, Any]) -> Tensor:
+    """[B, F]: the flattened preprocessed observation.state (+ environment_state) of a batch."""
+    parts = [batch[k].flatten(1).float() for k in STATE_KEYS if isinstance(batch.get(k), Tensor)]
+    if not parts:
+        raise ValueError(
+            "The policy gives no critic features and its batch holds no observation.state or "
+            "observation.environment_state for the critic to read."
+        )
+    return torch.cat(parts, dim=-1)
+
+
+# ------------------------------------------------------------------------------------------ critic
+
+
+def critic_kwargs(flags: CriticFlags) -> dict[str, Any]:
+    if flags.type == "mlp":
+        return {"hidden_sizes": tuple(flags.hidden_sizes)}
+    return {
+        "history": flags.history,
+        "dim": flags.dim,
+        "n_heads": flags.n_heads,
+        "n_layers": flags.n_layers,
+        "lambda_pred": flags.lambda_pred,
+    }
+
+
+def save_onpolicy_critic(critic: OnPolicyCritic, directory: Path, kwargs: dict[str, Any]) -> None:
+    from safetensors.torch import save_file
+
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().cpu() for k, v in critic.state_dict().items()}
+    save_file(state, str(directory / CRITIC_WEIGHTS))
+    meta = {"type": critic.kind, "feature_dim": critic.feature_dim, "action_dim": critic.action_dim,
+            "kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in kwargs.items()}}  # fmt: skip
+    (directory / CRITIC_CONFIG).write_text(json.dumps(meta, indent=2))
+
+
+def load_onpolicy_critic(directory: str | Path, device: str = "cpu") -> OnPolicyCritic:
+    """A critic :func:`save_onpolicy_critic` wrote (``checkpoints/last/critic``)."""
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    meta = json.loads((directory / CRITIC_CONFIG).read_text())
+    kwargs = dict(meta["kwargs"])
+    if "hidden_sizes" in kwargs:
+        kwargs["hidden_sizes"] = tuple(kwargs["hidden_sizes"])
+    critic = make_critic(meta["type"], meta["feature_dim"], meta["action_dim"], **kwargs)
+    critic.load_state_dict(load_file(str(directory / CRITIC_WEIGHTS)))
+    return critic.to(device)
+
+
+def _window_value(critic: OnPolicyCritic, history: list[Tensor], feat: Tensor) -> Tensor:
+    """V of one env's window: its decisions of this episode so far (oldest first) and ``feat``."""
+    frames = [*history, feat][-critic.history :]
+    pad = critic.history - len(frames)
+    x = torch.stack([torch.zeros_like(feat)] * pad + frames)[None]
+    valid = torch.tensor([[False] * pad + [True] * len(frames)], device=feat.device)
+    with torch.inference_mode():
+        return critic.values(x, valid)[0, -1]
+
+
+# ------------------------------------------------------------------------------------------- train
+
+
+def _save(cfg, out: Path, tag: str, policy, pre, post, adapter, critic, ckw, opts, iteration, env_steps):
+    from safetensors.torch import save_file
+
+    root = out / "checkpoints" / tag
+    model_dir = root / "pretrained_model"
+    policy.save_pretrained(model_dir)
+    pre.save_pretrained(model_dir)
+    post.save_pretrained(model_dir)
+    save_onpolicy_critic(critic, root / "critic", ckw)
+    extra = {
+        k: v.detach().cpu().contiguous()
+        for k, v in adapter.named_parameters()
+        if not k.startswith("policy.")
+    }
+    if extra:
+        save_file(extra, str(root / "adapter.safetensors"))
+    state_dir = root / "training_state"
+    state_dir.mkdir(parents=True, exist_ok=True)
+    torch.save({name: o.state_dict() for name, o in opts.items()}, state_dir / "optimizers.pt")
+    (state_dir / "train_state.json").write_text(
+        json.dumps({"iteration": iteration, "env_steps": env_steps, "seed": cfg.seed}, indent=2)
+    )
+
+
+def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
+    """Run PPO; returns the per-iteration stats (also logged and written to logs.jsonl), and with
+    ``return_models`` ``(stats, adapter, critic)``."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo envs; must precede the first mujoco import
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from tqdm import tqdm
+
+    from lerobot_wcm.rl.rollouts import load_policy
+
+    validate(cfg)
+    torch.manual_seed(cfg.seed)
+    policy, pre, post = load_policy(cfg.policy.path, cfg.device)
+    device = next(policy.parameters()).device
+    adapter_kw: dict[str, Any] = {"executed_steps": cfg.policy.executed_steps}
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    if isinstance(policy.config, ACTConfig):
+        adapter_kw["init_std"] = cfg.policy.init_std
+    else:
+        adapter_kw.update(noise_level=cfg.policy.noise_level, num_steps=cfg.policy.num_steps)
+    adapter: PolicyAdapter = make_adapter(policy, **adapter_kw)  # refuses policies with no log-prob
+
+    env_pre, env_post = make_env_pre_post_processors(cfg.env, policy.config)
+    vec = make_vector_env(cfg.env, cfg.num_envs, cfg.use_async_envs, cfg.max_episode_steps)
+    try:
+        stats, critic = _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm)
+        return (stats, adapter, critic) if return_models else stats
+    finally:
+        vec.close()
+
+
+def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm):
+    n, steps = cfg.num_envs, cfg.rollout_steps
+    env_dim = int(np.prod(vec.single_action_space.shape))
+    if env_dim != adapter.action_dim:
+        raise ValueError(
+            f"env/policy action-dim mismatch: the env {cfg.env.type!r} takes {env_dim}-D actions but the "
+            f"policy outputs {adapter.action_dim}-D actions (its output_features['action'])."
+        )
+    pipe = Pipeline(pre, post, env_pre, env_post, _task_strings(vec, n))
+    gen = torch.Generator(device=device).manual_seed(cfg.seed)
+    obs, _ = vec.reset(seed=cfg.seed)
+
+    use_adapter = cfg.critic.features == "auto" and adapter.feature_dim is not None
+
+    def features_of(batch, sample: RolloutSample | None = None) -> Tensor:
+        if use_adapter:
+            if sample is not None and sample.features is not None:
+                return sample.features.float()
+            return adapter.features(batch).float()
+        return state_features(batch)
+
+    first_batch = pipe.batch(obs)
+    feature_dim = int(features_of(first_batch).shape[-1])
+    exec_steps = adapter.executed_steps
+    pred_dim = exec_steps * adapter.action_dim
+    ckw = critic_kwargs(cfg.critic)
+    if cfg.critic.path:
+        critic = load_onpolicy_critic(cfg.critic.path, str(device))
+        if critic.feature_dim != feature_dim:
+            raise ValueError(
+                f"The critic at {cfg.critic.path} reads {critic.feature_dim}-D features, but this policy's "
+                f"critic features are {feature_dim}-D: a critic whose features do not match the policy's."
+            )
+        if critic.action_dim is not None and critic.action_dim != pred_dim:
+            raise ValueError(
+                f"The critic at {cfg.critic.path} reads {critic.action_dim}-D executed chunks, but this "
+                f"policy executes {exec_steps} x {adapter.action_dim} = {pred_dim}."
+            )
+    else:
+        critic = make_critic(cfg.critic.type, feature_dim, pred_dim, **ckw).to(device)
+    ckw = critic_kwargs(cfg.critic) if not cfg.critic.path else json.loads(
+        (Path(cfg.critic.path) / CRITIC_CONFIG).read_text())["kwargs"]  # fmt: skip
+    k = critic.history
+    stream = critic.streaming(n)
+    pol_params = [p for p in adapter.parameters() if p.requires_grad]
+    opt_pol = torch.optim.AdamW(pol_params, lr=cfg.policy.lr)
+    opt_critic = torch.optim.AdamW(critic.parameters(), lr=cfg.critic.lr)
+    out = Path(cfg.output_dir) if cfg.output_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, default=str))
+
+    first = torch.ones(n, dtype=torch.bool)  # the next decision starts an episode
+    hist: list[deque] = [deque(maxlen=max(k - 1, 1)) for _ in range(n)]  # this episode's last K-1 features
+    # The previous iteration's last K-1 decisions, so that the critic's windows reach back past it.
+    tail_f = torch.zeros(n, k - 1, feature_dim, device=device)
+    tail_a = torch.zeros(n, k - 1, pred_dim, device=device)
+    tail_valid = torch.zeros(n, k - 1, dtype=torch.bool, device=device)
+    tail_first = torch.zeros(n, k - 1, dtype=torch.bool, device=device)
+    ep_return = np.zeros(n)
+    ep_success = np.zeros(n, dtype=bool)
+    env_steps = 0
+    history_stats: list[dict[str, float]] = []
+    batch_next = first_batch
+
+    for it in tqdm(range(1, cfg.iterations + 1), desc="ppo", disable=None):
+        t0 = time.perf_counter()
+        batches, samples = [], []
+        feats = torch.zeros(steps, n, feature_dim, device=device)
+        values = torch.zeros(steps, n, device=device)
+        rewards = torch.zeros(steps, n)
+        dones = torch.zeros(steps, n, dtype=torch.bool)
+        truncs = torch.zeros(steps, n, dtype=torch.bool)
+        firsts = torch.zeros(steps, n, dtype=torch.bool)
+        boot = torch.zeros(steps, n)
+        finished_returns, finished_success = [], []
+        adapter.eval()
+        critic.eval()
+        for t in range(steps):
+            batch = batch_next
+            sample = adapter.rollout(batch, gen)
+            f = features_of(batch, sample)
+            firsts[t] = first
+            for i in range(n):
+                if first[i]:
+                    hist[i].clear()
+            values[t] = stream.step(f, first.to(device))
+            feats[t] = f
+            batches.append(batch)
+            samples.append(sample)
+            chunk = pipe.actions(sample.action)
+            paused = np.zeros(n, dtype=bool)
+            final_obs: dict[int, Any] = {}
+            for j in range(exec_steps):
+                act = chunk[:, j].astype(np.float32)
+                act[paused] = np.nan
+                obs, _, term, trunc, info = vec.step(act)
+                active = ~paused
+                env_steps += int(active.sum())
+                ended = (np.asarray(term) | np.asarray(trunc)) & active
+                succ = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool).copy()
+                if "final_info" in info and ended.any():
+                    fin = info["final_info"]
+                    fin_succ = np.asarray(fin.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+                    succ = np.where(ended, fin_succ, succ)
+                new = succ & active & ~ep_success
+                ep_success |= new
+                rewards[t] += torch.from_numpy(new.astype(np.float32))
+                ep_return += new
+                for i in np.flatnonzero(ended):
+                    if term[i]:
+                        dones[t, i] = True
+                    else:
+                        truncs[t, i] = True
+                        final_obs[int(i)] = info["final_obs"][i]
+                    finished_returns.append(float(ep_return[i]))
+                    finished_success.append(bool(ep_success[i]))
+                    ep_return[i], ep_success[i] = 0.0, False
+                paused |= ended
+            for i in range(n):
+                hist[i].append(f[i])
+            if final_obs:  # bootstrap values of truncated episodes from their real final observation
+                rows = sorted(final_obs)
+                fb = pipe.batch(_stack_obs([final_obs[i] for i in rows]), rows)
+                ff = features_of(fb)
+                for r, i in enumerate(rows):
+                    boot[t, i] = _window_value(critic, list(hist[i]), ff[r]).cpu()
+            first = torch.from_numpy(paused.copy())
+            batch_next = pipe.batch(obs)
+        # V(s_T) of the observation after the batch (its own window, not added to the stream).
+        f_last = features_of(batch_next)
+        last_values = torch.stack([
+            _window_value(critic, [] if first[i] else list(hist[i]), f_last[i]) for i in range(n)
+        ]).cpu()  # fmt: skip
+        rollout_time = time.perf_counter() - t0
+
+        adv, returns = gae(rewards, values.cpu(), dones, truncs, last_values, boot, cfg.gamma, cfg.lam)
+        adv_n = ppo.normalize_advantages(adv)
+        old_lp = torch.stack([adapter.chunk_logprob(s.logprob) for s in samples])  # [T, N]
+        # [N, T, executed_steps * A]: the executed part of each chunk, the world head's input.
+        exec_actions = torch.stack([s.action[:, :exec_steps].flatten(1) for s in samples], 1).float()
+        # Critic windows: [N, K-1+T] with the previous iteration's tail in front.
+        c_feats = torch.cat([tail_f, feats.transpose(0, 1)], 1)
+        c_actions = torch.cat([tail_a, exec_actions.to(device)], 1)
+        c_valid = torch.cat([tail_valid, torch.ones(n, steps, dtype=torch.bool, device=device)], 1)
+        c_first = torch.cat([tail_first, firsts.transpose(0, 1).to(device)], 1)
+
+        adapter.train()
+        critic.train()
+        stats_acc: dict[str, list[float]] = {}
+        first_ratio = None
+        perm_gen = torch.Generator().manual_seed(cfg.seed * 1000 + it)
+        for _epoch in range(cfg.update_epochs):
+            perm = torch.randperm(n, generator=perm_gen)
+            for mb in perm.chunk(cfg.num_minibatches):
+                mb_batch = _cat([_select(b, mb) for b in batches])
+                mb_sample = RolloutSample.cat([s[mb.to(s.action.device)] for s in samples]).to(device)
+                lp = adapter.chunk_logprob(adapter.logprob(mb_batch, mb_sample))
+                loss_pi, st = ppo.policy_loss(
+                    lp, old_lp[:, mb].reshape(-1).to(lp.device), adv_n[:, mb].reshape(-1).to(lp.device),
+                    clip_low=cfg.clip, clip_high=cfg.clip, dual_clip=cfg.dual_clip,
+                )
+                if first_ratio is None:
+                    ratio = torch.exp(lp.detach() - old_lp[:, mb].reshape(-1).to(lp.device))
+                    first_ratio = (ratio.mean().item(), (ratio - 1).abs().max().item())
+                if cfg.entropy_coef and hasattr(adapter, "entropy"):
+                    ent = adapter.entropy().mean()
+                    loss_pi = loss_pi - cfg.entropy_coef * ent
+                opt_pol.zero_grad(set_to_none=True)
+                loss_pi.backward()
+                st["policy_grad_norm"] = torch.nn.utils.clip_grad_norm_(pol_params, cfg.grad_clip)
+                opt_pol.step()
+
+                md = mb.to(device)
+                loss_v, vst = critic.loss(
+                    c_feats[md], c_valid[md], returns[:, mb].T.to(device), values[:, md].T,
+                    actions=c_actions[md][:, :-1], first=c_first[md],
+                    value_clip=cfg.value_clip, huber_delta=cfg.huber_delta,
+                )  # fmt: skip
+                opt_critic.zero_grad(set_to_none=True)
+                loss_v.backward()
+                vst["critic_grad_norm"] = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
+                opt_critic.step()
+                for key, val in {**st, **vst}.items():
+                    stats_acc.setdefault(key, []).append(float(val))
+        keep = k - 1
+        if keep:
+            tail_f, tail_a = c_feats[:, -keep:].clone(), c_actions[:, -keep:].clone()
+            tail_valid, tail_first = c_valid[:, -keep:].clone(), c_first[:, -keep:].clone()
+
+        stats = {key: float(np.mean(v)) for key, v in stats_acc.items()}
+        stats.update(
+            iteration=it,
+            env_steps=env_steps,
+            episodes=len(finished_returns),
+            success_rate=float(np.mean(finished_success)) if finished_success else float("nan"),
+            episode_return=float(np.mean(finished_returns)) if finished_returns else float("nan"),
+            explained_variance=float(ppo.explained_variance(values.cpu(), returns)),
+            first_ratio_mean=first_ratio[0],
+            first_ratio_max_abs_dev=first_ratio[1],
+            env_steps_per_s=n * steps * exec_steps / max(rollout_time, 1e-9),
+            reward_mean=float(rewards.mean()),
+            iteration_s=time.perf_counter() - t0,
+        )
+        if hasattr(adapter, "entropy"):
+            stats["entropy"] = float(adapter.entropy().detach().mean())
+        history_stats.append(stats)
+        logger.info(
+            "iter %d | env_steps %d | success %.3f | return %.3f | value_loss %.4f | ev %.3f | kl %.2e | "
+            "clipfrac %.3f | ratio0 %.6f | entropy %s | %.1f env steps/s", it, env_steps,
+            stats["success_rate"], stats["episode_return"], stats.get("value_loss", math.nan),
+            stats["explained_variance"], stats.get("approx_kl", math.nan),
+            stats.get("clip_fraction", math.nan),
+            stats["first_ratio_mean"], f"{stats['entropy']:.3f}" if "entropy" in stats else "-",
+            stats["env_steps_per_s"],
+        )  # fmt: skip
+        if out is not None:
+            with (out / "logs.jsonl").open("a") as fh:
+                fh.write(json.dumps(stats) + "\n")
+            opts = {"policy": opt_pol, "critic": opt_critic}
+            args = (cfg, out, "last", policy, pre, post, adapter, critic, ckw, opts, it, env_steps)
+            _save(*args)
+            if cfg.save_freq and it % cfg.save_freq == 0:
+                _save(cfg, out, f"{it:06d}", *args[3:])
+    return history_stats, critic
+
+
+def main(argv: list[str] | None = None) -> None:
+    import draccus
+
+    cfg = draccus.parse(TrainOnPolicyConfig, args=argv)
+    stats = train(cfg)
+    if cfg.output_dir is not None:
+        print(f"Checkpoints written to {Path(cfg.output_dir).resolve() / 'checkpoints' / 'last'}")
+    if stats:
+        print(json.dumps(stats[-1]))

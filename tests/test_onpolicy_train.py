@@ -1,0 +1,284 @@
+"""`lerobot-wcm train-onpolicy` end to end: a tiny Gaussian ACT on LeRobot's MetaWorld env (2 envs, a few
+decisions, 2 PPO iterations), its checkpoints reloading, and the trainer's refusals."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+pytest.importorskip("metaworld")
+
+from lerobot_wcm.rl.onpolicy import train as T  # noqa: E402
+
+STATS = {
+    key: {"mean": torch.zeros(4), "std": torch.ones(4), "min": -torch.ones(4), "max": torch.ones(4)}
+    for key in ("observation.state", "action")
+}
+ENV = ["--env.type=metaworld", "--env.task=metaworld-reach-v3"]
+
+
+def _save_act(root: Path, action_dim: int = 4, policy_type: str = "act", image: bool = True) -> Path:
+    """A tiny ACT (or weighted_act) with its processors; MetaWorld's inputs, or state-only ones."""
+    from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
+
+    second = (
+        {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 480, 480))} if image
+        else {"observation.environment_state": PolicyFeature(FeatureType.ENV, (2,))}
+    )  # fmt: skip
+    cfg = make_policy_config(
+        policy_type, pretrained_backbone_weights=None, dim_model=16, n_heads=2, dim_feedforward=32,
+        latent_dim=8, n_encoder_layers=1, n_decoder_layers=1, chunk_size=4, n_action_steps=2, device="cpu",
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,)), **second},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy = get_policy_class(policy_type)(cfg)
+    stats = {k: {s: v[:action_dim] for s, v in d.items()} if k == "action" else d for k, d in STATS.items()}
+    stats["observation.environment_state"] = {s: v[:2] for s, v in STATS["observation.state"].items()}
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    policy.save_pretrained(root)
+    pre.save_pretrained(root)
+    post.save_pretrained(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ppo")
+    policy_path = _save_act(tmp / "act")
+    out = tmp / "out"
+    argv = [
+        f"--policy.path={policy_path}", *ENV, "--critic.type=wcm", "--critic.dim=16", "--critic.n_heads=2",
+        "--critic.n_layers=1", "--critic.history=2", "--num_envs=2", "--rollout_steps=3", "--iterations=2",
+        "--update_epochs=2", "--num_minibatches=2", "--max_episode_steps=5", f"--output_dir={out}",
+    ]  # fmt: skip
+    cfg = __import__("draccus").parse(T.TrainOnPolicyConfig, args=argv)
+    stats, _, critic = T.train(cfg, return_models=True)
+    return out, stats, policy_path, critic
+
+
+def test_runs_logs_and_writes_checkpoints(run):
+    out, stats, _, _ = run
+    assert len(stats) == 2
+    lines = [json.loads(x) for x in (out / "logs.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [1, 2]
+    for key in ("success_rate", "episode_return", "value_loss", "pred_loss", "explained_variance",
+                "approx_kl", "clip_fraction", "entropy", "env_steps_per_s", "first_ratio_mean"):  # fmt: skip
+        assert key in lines[-1], key
+    # 2 envs x 3 decisions x 2 executed actions per iteration; a 5-step time limit ends episodes
+    # mid-chunk, so the env steps are fewer (a held env does no work) and episodes end inside.
+    assert 0 < lines[0]["env_steps"] <= 12 and lines[0]["episodes"] >= 2
+    last = out / "checkpoints" / "last"
+    for name in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
+                 "critic/model.safetensors", "critic/config.json", "adapter.safetensors",
+                 "training_state/train_state.json"):  # fmt: skip
+        assert (last / name).is_file(), name
+    assert json.loads((last / "training_state/train_state.json").read_text())["iteration"] == 2
+
+
+def test_first_ratio_is_one(run):
+    _, stats, _, _ = run
+    for s in stats:  # first minibatch of the first epoch: unchanged weights
+        assert s["first_ratio_max_abs_dev"] < 1e-5, s["first_ratio_max_abs_dev"]
+        assert abs(s["first_ratio_mean"] - 1) < 1e-6
+
+
+def test_policy_checkpoint_reloads_with_lerobot(run):
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.factory import make_env_config
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    out, _, _, _ = run
+    path = out / "checkpoints/last/pretrained_model"
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.pretrained_path = path
+    policy = make_policy(cfg, env_cfg=make_env_config("metaworld", task="metaworld-reach-v3"))
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path))
+    batch = pre({"observation.state": torch.zeros(1, 4), "observation.image": torch.rand(1, 3, 480, 480),
+                 "task": ["reach"]})  # fmt: skip
+    action = post(policy.select_action(batch))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+    # The trained weights, not the initial ones.
+    from safetensors.torch import load_file
+
+    trained = load_file(str(path / "model.safetensors"))
+    initial = load_file(str(run[2] / "model.safetensors"))
+    assert any(not torch.equal(trained[k], initial[k]) for k in trained)
+    log_std = load_file(str(out / "checkpoints/last/adapter.safetensors"))["log_std"]
+    assert log_std.shape == (4,)
+
+
+def test_critic_checkpoint_reloads_with_same_values(run):
+    out, _, _, trained = run
+    critic = T.load_onpolicy_critic(out / "checkpoints/last/critic").eval()
+    trained.eval()
+    assert critic.kind == "wcm" and critic.feature_dim == 4 and critic.history == 2  # the flattened state
+    feats = torch.randn(3, 5, critic.feature_dim, generator=torch.Generator().manual_seed(0))
+    first = torch.tensor([[True, False, False, True, False]] * 3)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            critic.values(feats, None, first), trained.values(feats, None, first), rtol=0, atol=0
+        )
+    stream_a, stream_b = critic.streaming(3), trained.streaming(3)
+    for t in range(5):
+        a, b = stream_a.step(feats[:, t], first[:, t]), stream_b.step(feats[:, t], first[:, t])
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_logging_and_cli_entry(tmp_path, caplog):
+    from lerobot_wcm.cli import COMMANDS
+
+    assert COMMANDS["train-onpolicy"][0] == "lerobot_wcm.rl.onpolicy.train"
+    policy_path = _save_act(tmp_path / "act")
+    with caplog.at_level(logging.INFO, logger=T.__name__):
+        T.main([f"--policy.path={policy_path}", *ENV, "--critic.type=mlp", "--critic.hidden_sizes=[16]",
+                "--num_envs=2", "--rollout_steps=2", "--iterations=1", "--update_epochs=1"])  # fmt: skip
+    text = caplog.text
+    for word in ("success", "value_loss", "ev", "kl", "clipfrac", "env steps/s"):
+        assert word in text
+
+
+# ------------------------------------------------------------------------------------------ refusals
+
+
+def test_refuses_a_policy_with_no_log_prob(tmp_path):
+    from lerobot.policies.factory import get_policy_class, make_policy_config
+
+    cfg = make_policy_config(
+        "vqbet", device="cpu", pretrained_backbone_weights=None, gpt_n_layer=1, gpt_hidden_dim=32,
+        gpt_n_head=2,
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+                        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+    )  # fmt: skip
+    policy = get_policy_class("vqbet")(cfg)
+    from lerobot.policies.factory import make_pre_post_processors
+
+    pre, post = make_pre_post_processors(cfg, dataset_stats=STATS)
+    for x in (policy, pre, post):
+        x.save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match="no stochastic head or log-prob"):
+        T.main([f"--policy.path={tmp_path}", *ENV, "--iterations=1"])
+
+
+def test_refuses_an_action_dim_mismatch(tmp_path):
+    policy_path = _save_act(tmp_path / "act", action_dim=3)
+    with pytest.raises(ValueError, match="action-dim mismatch.*4-D.*3-D"):
+        T.main([f"--policy.path={policy_path}", *ENV, "--num_envs=1", "--iterations=1"])
+
+
+def test_refuses_a_critic_with_other_features(tmp_path):
+    critic = T.make_critic("mlp", 7, hidden_sizes=(8,))
+    T.save_onpolicy_critic(critic, tmp_path / "critic", {"hidden_sizes": (8,)})
+    policy_path = _save_act(tmp_path / "act")
+    with pytest.raises(ValueError, match="features do not match the policy's"):
+        T.main([f"--policy.path={policy_path}", *ENV, "--num_envs=1", "--iterations=1",
+                f"--critic.path={tmp_path / 'critic'}"])  # fmt: skip
+
+
+# ---------------------------------------------------- episode ends, sparse reward, held envs (toy env)
+
+
+class _Toy(gym.Env):
+    """Succeeds (and terminates) at its `succeed_at`-th step, or never; a shaped reward of 5 per step
+    that the trainer must ignore. Counts the steps it really simulates."""
+
+    metadata = {"render_fps": 10}
+    steps_done = 0
+
+    def __init__(self, succeed_at: int | None):
+        self.succeed_at = succeed_at
+        self.observation_space = spaces.Dict({
+            "agent_pos": spaces.Box(-100, 100, (4,), np.float64),
+            "environment_state": spaces.Box(-100, 100, (2,), np.float64),
+        })  # fmt: skip
+        self.action_space = spaces.Box(-1, 1, (4,), np.float32)
+        self.task_description = "toy task"
+
+    def _obs(self):
+        t = float(self.t)
+        return {"agent_pos": np.full(4, t), "environment_state": np.full(2, -t)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {"is_success": False}
+
+    def step(self, action):
+        assert np.isfinite(action).all(), "a held env was stepped"
+        type(self).steps_done += 1
+        self.t += 1
+        success = self.succeed_at is not None and self.t >= self.succeed_at
+        return self._obs(), 5.0, success, False, {"is_success": success}
+
+
+@EnvConfig.register_subclass("wcm_test_toy")
+@dataclass
+class ToyEnvConfig(EnvConfig):
+    task: str | None = "toy"
+    succeed_at: int | None = 3
+    features: dict = field(default_factory=lambda: {"action": PolicyFeature(FeatureType.ACTION, (4,))})
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {}
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        fns = [lambda: _Toy(self.succeed_at) for _ in range(n_envs)]
+        return {"toy": {0: gym.vector.SyncVectorEnv(fns)}}
+
+
+@pytest.mark.parametrize("critic_type", ["wcm", "mlp"])
+def test_success_ends_episodes_mid_chunk_with_a_sparse_reward(tmp_path, critic_type):
+    # Success at step 3 with 2 executed actions per decision: each episode is 2 decisions, the second
+    # cut after 1 action (the env is held, not stepped, for the rest of its chunk).
+    policy_path = _save_act(tmp_path / "act", policy_type="weighted_act", image=False)
+    cfg = T.TrainOnPolicyConfig(
+        env=ToyEnvConfig(succeed_at=3), policy=T.PolicyFlags(path=str(policy_path)),
+        critic=T.CriticFlags(type=critic_type, dim=16, n_heads=2, n_layers=1, hidden_sizes=[16]),
+        num_envs=2, rollout_steps=4, iterations=2, update_epochs=1,
+    )  # fmt: skip
+    _Toy.steps_done = 0
+    stats = T.train(cfg)
+    for s in stats:
+        assert s["episodes"] == 4 and s["success_rate"] == 1.0 and s["episode_return"] == 1.0
+        assert s["env_steps"] - (stats[0]["env_steps"] if s is stats[1] else 0) == 12
+        assert s["reward_mean"] == 0.5  # +1 once per episode, the shaped reward ignored
+        assert s["first_ratio_max_abs_dev"] == 0.0
+    assert _Toy.steps_done == 24
+
+
+def test_time_limit_truncates_mid_chunk_and_bootstraps(tmp_path):
+    policy_path = _save_act(tmp_path / "act", image=False)
+    cfg = T.TrainOnPolicyConfig(
+        env=ToyEnvConfig(succeed_at=None), policy=T.PolicyFlags(path=str(policy_path)),
+        critic=T.CriticFlags(type="wcm", dim=16, n_heads=2, n_layers=1),
+        num_envs=2, rollout_steps=4, iterations=1, update_epochs=1, max_episode_steps=3,
+    )  # fmt: skip
+    _Toy.steps_done = 0
+    (s,) = T.train(cfg)
+    assert s["episodes"] == 4 and s["success_rate"] == 0.0 and s["reward_mean"] == 0.0
+    assert s["env_steps"] == 12 == _Toy.steps_done
+
+
+def test_async_vector_env(tmp_path):
+    policy_path = _save_act(tmp_path / "act", image=False)
+    cfg = T.TrainOnPolicyConfig(
+        env=ToyEnvConfig(succeed_at=3), policy=T.PolicyFlags(path=str(policy_path)),
+        critic=T.CriticFlags(type="wcm", dim=16, n_heads=2, n_layers=1),
+        num_envs=2, rollout_steps=4, iterations=1, update_epochs=1, use_async_envs=True,
+    )  # fmt: skip
+    (s,) = T.train(cfg)
+    assert s["episodes"] == 4 and s["success_rate"] == 1.0 and s["env_steps"] == 12
