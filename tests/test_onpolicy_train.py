@@ -83,8 +83,10 @@ def test_runs_logs_and_writes_checkpoints(run):
     last = out / "checkpoints" / "last"
     for name in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
                  "critic/model.safetensors", "critic/config.json", "adapter.safetensors",
-                 "training_state/train_state.json"):  # fmt: skip
+                 "training_state/train_state.json", "training_state/optimizers/policy/optimizer_state.safetensors",
+                 "training_state/optimizers/critic/optimizer_state.safetensors"):  # fmt: skip
         assert (last / name).is_file(), name
+    assert not [p for p in out.rglob("*") if p.suffix in (".pt", ".pth", ".pkl")]  # no pickles
     assert json.loads((last / "training_state/train_state.json").read_text())["iteration"] == 2
 
 

@@ -358,7 +358,10 @@ def _save(cfg, out: Path, tag: str, policy, pre, post, adapter, critic, ckw, opt
         save_file(extra, str(root / "adapter.safetensors"))
     state_dir = root / "training_state"
     state_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({name: o.state_dict() for name, o in opts.items()}, state_dir / "optimizers.pt")
+    # LeRobot's own optimizer-state format (safetensors + JSON), never a pickle.
+    from lerobot.optim.optimizers import save_optimizer_state
+
+    save_optimizer_state(opts, state_dir / "optimizers")
     (state_dir / "train_state.json").write_text(
         json.dumps({"iteration": iteration, "env_steps": env_steps, "seed": cfg.seed}, indent=2)
     )
