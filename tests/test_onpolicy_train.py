@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,7 +84,8 @@ def test_runs_logs_and_writes_checkpoints(run):
     last = out / "checkpoints" / "last"
     for name in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
                  "critic/model.safetensors", "critic/config.json", "adapter.safetensors",
-                 "training_state/train_state.json", "training_state/optimizers/policy/optimizer_state.safetensors",
+                 "training_state/train_state.json",
+                 "training_state/optimizers/policy/optimizer_state.safetensors",
                  "training_state/optimizers/critic/optimizer_state.safetensors"):  # fmt: skip
         assert (last / name).is_file(), name
     assert not [p for p in out.rglob("*") if p.suffix in (".pt", ".pth", ".pkl")]  # no pickles
@@ -284,3 +286,187 @@ def test_async_vector_env(tmp_path):
     )  # fmt: skip
     (s,) = T.train(cfg)
     assert s["episodes"] == 4 and s["success_rate"] == 1.0 and s["env_steps"] == 12
+
+
+# ------------------------------------------------------------------ Flow-SDE: tiny π0 / π0.5 end to end
+
+
+def _save_tiny_pi(path: Path, policy_type: str, tokenizer: Path, input_features: dict, action_dim: int):
+    """`tiny_models.save_tiny_pi_vla` for other features (here MetaWorld's: `observation.image` 480 px,
+    4-d state and action); build and load it under the `tiny_pi` fixture."""
+    import importlib
+    from unittest import mock
+
+    from lerobot.policies.pi0 import PI0Config, PI0Policy, make_pi0_pre_post_processors
+    from lerobot.policies.pi05 import PI05Config, PI05Policy, make_pi05_pre_post_processors
+    from lerobot.processor import TokenizerProcessorStep
+    from tiny_models import TINY_PI_FLAGS
+
+    config_cls, policy_cls, make_processors = {
+        "pi0": (PI0Config, PI0Policy, make_pi0_pre_post_processors),
+        "pi05": (PI05Config, PI05Policy, make_pi05_pre_post_processors),
+    }[policy_type]
+    # n_action_steps 2 of a 4-step chunk: the env executes part of each chunk.
+    config = config_cls(
+        **{**TINY_PI_FLAGS, "n_action_steps": 2}, input_features=input_features,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy_cls(config).save_pretrained(path)
+    stats = {}
+    for key, ft in {**input_features, "action": PolicyFeature(FeatureType.ACTION, (action_dim,))}.items():
+        if ft.type is not FeatureType.VISUAL:
+            d = ft.shape[0]
+            stats[key] = {"mean": torch.zeros(d), "std": torch.ones(d), "min": -torch.ones(d),
+                          "max": torch.ones(d), "q01": -torch.ones(d), "q99": torch.ones(d)}  # fmt: skip
+
+    def local_tokenizer(**kw):
+        return TokenizerProcessorStep(**{**kw, "tokenizer_name": str(tokenizer)})
+
+    module = importlib.import_module(make_processors.__module__)
+    with mock.patch.object(module, "TokenizerProcessorStep", local_tokenizer):
+        pre, post = make_processors(config, stats)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path
+
+
+MW_PI_FEATURES = {
+    "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 480, 480)),
+    "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+}
+
+
+@pytest.mark.parametrize("policy_type", ["pi0", "pi05"])
+def test_flow_sde_pi_end_to_end_on_metaworld(tmp_path, tiny_pi, tokenizer, policy_type):
+    """A tiny π runs 2 PPO iterations of Flow-SDE on LeRobot's MetaWorld env; its policy checkpoint
+    reloads with LeRobot and its critic with load_onpolicy_critic."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.factory import make_env_config
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from safetensors.torch import load_file
+
+    policy_path = _save_tiny_pi(tmp_path / policy_type, policy_type, tokenizer, MW_PI_FEATURES, 4)
+    out = tmp_path / "out"
+    argv = [
+        f"--policy.path={policy_path}", *ENV, "--critic.type=wcm", "--critic.dim=16", "--critic.n_heads=2",
+        "--critic.n_layers=1", "--critic.history=2", "--num_envs=2", "--rollout_steps=2", "--iterations=2",
+        "--update_epochs=1", "--num_minibatches=2", "--max_episode_steps=3", f"--output_dir={out}",
+    ]  # fmt: skip
+    cfg = __import__("draccus").parse(T.TrainOnPolicyConfig, args=argv)
+    stats, adapter, critic = T.train(cfg, return_models=True)
+    assert len(stats) == 2
+    for s in stats:
+        assert s["first_ratio_max_abs_dev"] == 0.0 and s["first_ratio_mean"] == 1.0, s  # exactly 1
+        assert math.isfinite(s["value_loss"]) and math.isfinite(s["approx_kl"])
+    assert stats[0]["env_steps"] > 0 and stats[0]["episodes"] >= 2  # 3-step limit, 2 actions a decision
+
+    path = out / "checkpoints/last/pretrained_model"
+    pcfg = PreTrainedConfig.from_pretrained(path)
+    assert pcfg.type == policy_type
+    pcfg.pretrained_path = path
+    policy = make_policy(pcfg, env_cfg=make_env_config("metaworld", task="metaworld-reach-v3"))
+    pre, post = make_pre_post_processors(pcfg, pretrained_path=str(path))
+    batch = pre({"observation.state": torch.zeros(1, 4), "observation.image": torch.rand(1, 3, 480, 480),
+                 "task": ["reach"]})  # fmt: skip
+    action = post(policy.select_action(batch))
+    assert action.shape == (1, 4) and torch.isfinite(action).all()
+    trained = load_file(str(path / "model.safetensors"))
+    initial = load_file(str(policy_path / "model.safetensors"))
+    assert trained.keys() == initial.keys()
+    assert any(not torch.equal(trained[k], initial[k]) for k in trained)  # the trained weights
+    loaded = policy.state_dict()
+    for k, v in adapter.policy.state_dict().items():
+        torch.testing.assert_close(loaded[k], v, rtol=0, atol=0)
+
+    reloaded = T.load_onpolicy_critic(out / "checkpoints/last/critic").eval()
+    critic.eval()
+    assert reloaded.feature_dim == adapter.feature_dim  # the VLM prefix width
+    feats = torch.randn(2, 4, reloaded.feature_dim, generator=torch.Generator().manual_seed(0))
+    first = torch.tensor([[True, False, True, False]] * 2)
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded.values(feats, None, first), critic.values(feats, None, first),
+                                   rtol=0, atol=0)  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------- resume
+
+
+def _toy_cfg(policy_path: Path, out: Path, iterations: int, **kw) -> T.TrainOnPolicyConfig:
+    return T.TrainOnPolicyConfig(
+        env=ToyEnvConfig(succeed_at=3), policy=T.PolicyFlags(path=str(policy_path)),
+        critic=T.CriticFlags(type="wcm", dim=16, n_heads=2, n_layers=1, history=2),
+        num_envs=2, rollout_steps=3, iterations=iterations, update_epochs=1, output_dir=out, save_freq=1,
+        **kw,
+    )  # fmt: skip
+
+
+def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
+    from lerobot.optim.optimizers import load_optimizer_state_dict
+    from safetensors.torch import load_file
+
+    policy_path = _save_act(tmp_path / "act", image=False)
+    out = tmp_path / "out"
+    first = T.train(_toy_cfg(policy_path, out, 2))
+    ckpt = out / "checkpoints" / "000002"  # checkpoints/last as it was after iteration 2
+    assert json.loads((ckpt / "training_state/train_state.json").read_text())["iteration"] == 2
+
+    seen = {}
+    real_train, real_load_critic = T._train, T.load_onpolicy_critic
+
+    def spy_train(cfg, policy, pre, post, adapter, *args):  # the weights the resumed run starts from
+        seen["policy"] = {k: v.clone() for k, v in adapter.policy.state_dict().items()}
+        seen["log_std"] = adapter.log_std.detach().clone()
+        return real_train(cfg, policy, pre, post, adapter, *args)
+
+    def spy_critic(path, *args):
+        seen["critic_path"] = Path(path)
+        seen["critic"] = critic = real_load_critic(path, *args)
+        seen["critic_state"] = {k: v.clone() for k, v in critic.state_dict().items()}
+        return critic
+
+    monkeypatch.setattr(T, "_train", spy_train)
+    monkeypatch.setattr(T, "load_onpolicy_critic", spy_critic)
+    # --policy.path is not needed on resume: the policy comes from the checkpoint.
+    cfg = _toy_cfg(policy_path, out, 3, resume=True)
+    cfg.policy.path = None
+    (third,) = T.train(cfg)
+
+    assert third["iteration"] == 3
+    lines = [json.loads(x) for x in (out / "logs.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [1, 2, 3]
+    assert lines[:2] == first
+    # The count continues; the envs start new episodes, so iteration 3 steps as much as iteration 1.
+    assert third["env_steps"] == first[1]["env_steps"] + first[0]["env_steps"]
+    state = json.loads((out / "checkpoints/last/training_state/train_state.json").read_text())
+    assert state["iteration"] == 3 and state["env_steps"] == third["env_steps"]
+    # Policy weights, log_std and the critic start from the iteration-2 checkpoint, not from --policy.path.
+    saved = load_file(str(ckpt / "pretrained_model/model.safetensors"))
+    initial = load_file(str(policy_path / "model.safetensors"))
+    assert any(not torch.equal(saved[k], initial[k]) for k in saved)
+    for k, v in saved.items():
+        torch.testing.assert_close(seen["policy"][k], v, rtol=0, atol=0)
+    torch.testing.assert_close(seen["log_std"], load_file(str(ckpt / "adapter.safetensors"))["log_std"])
+    assert seen["critic_path"].parent.name == "last" and seen["critic_path"].name == "critic"
+    for k, v in load_file(str(ckpt / "critic/model.safetensors")).items():
+        torch.testing.assert_close(seen["critic_state"][k], v, rtol=0, atol=0)
+    # Both optimisers continue: one step per iteration here, so AdamW's step count reaches 3, not 1.
+    for name in ("policy", "critic"):
+        before = load_optimizer_state_dict(ckpt / "training_state/optimizers" / name)["state"]
+        after = load_optimizer_state_dict(out / "checkpoints/last/training_state/optimizers" / name)["state"]
+        assert {float(s["step"]) for s in before.values()} == {2.0}
+        assert {float(s["step"]) for s in after.values()} == {3.0}
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path):
+    policy_path = _save_act(tmp_path / "act", image=False)
+    with pytest.raises(ValueError, match="--resume=true but .* holds no checkpoint to resume from"):
+        T.train(_toy_cfg(policy_path, tmp_path / "empty", 1, resume=True))
+    with pytest.raises(ValueError, match="--resume=true needs --output_dir"):
+        T.train(_toy_cfg(policy_path, None, 1, resume=True))
+    # A fresh run never writes into an earlier run's folder.
+    (tmp_path / "earlier").mkdir()
+    (tmp_path / "earlier" / "logs.jsonl").write_text("{}\n")
+    with pytest.raises(FileExistsError, match="already holds a run; continue it with --resume=true"):
+        T.train(_toy_cfg(policy_path, tmp_path / "earlier", 1))
+    assert (tmp_path / "earlier" / "logs.jsonl").read_text() == "{}\n"

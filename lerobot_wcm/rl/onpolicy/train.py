@@ -33,7 +33,9 @@ decision (``--critic.features=state``); a policy with neither is refused.
 ``lerobot-eval`` load it), ``critic/`` (``model.safetensors`` + ``config.json``, loaded by
 :func:`load_onpolicy_critic`), ``adapter.safetensors`` (the Gaussian ``log_std``) and
 ``training_state/`` (``train_state.json`` with the iteration, optimiser states). Logs: Python logging,
-tqdm, and ``output_dir/logs.jsonl`` (one line of stats per iteration).
+tqdm, and ``output_dir/logs.jsonl`` (one line of stats per iteration). ``--resume=true`` (same
+``--output_dir``) reloads all of ``checkpoints/last`` and continues the iteration and env-step counts
+up to ``--iterations``; the envs start new episodes and the critic's window history starts empty.
 """
 
 from __future__ import annotations
@@ -126,12 +128,39 @@ class TrainOnPolicyConfig:
     device: str | None = None
     # Save checkpoints/<iteration> every save_freq iterations (checkpoints/last always); 0: last only.
     save_freq: int = 0
+    # Continue from output_dir/checkpoints/last (policy, log_std, critic, optimizers, iteration) up to
+    # --iterations; the envs start new episodes.
+    resume: bool = False
+
+
+def resume_checkpoint(cfg: TrainOnPolicyConfig) -> Path | None:
+    """``output_dir/checkpoints/last`` for ``--resume=true`` (refused without one); None otherwise.
+    A fresh run refuses an output_dir that already holds files, as lerobot-train does."""
+    if not cfg.resume:
+        if cfg.output_dir is not None and Path(cfg.output_dir).is_dir() and any(Path(cfg.output_dir).iterdir()):
+            raise FileExistsError(
+                f"--output_dir={cfg.output_dir} already holds a run; continue it with --resume=true, "
+                "or choose another --output_dir"
+            )
+        return None
+    if cfg.output_dir is None:
+        raise ValueError("--resume=true needs --output_dir (the run to continue)")
+    last = Path(cfg.output_dir) / "checkpoints" / "last"
+    needed = ("pretrained_model/config.json", "critic/config.json", "training_state/train_state.json",
+              "training_state/optimizers/policy", "training_state/optimizers/critic")  # fmt: skip
+    missing = [name for name in needed if not (last / name).exists()]
+    if missing:
+        raise ValueError(
+            f"--resume=true but {last} holds no checkpoint to resume from (missing {', '.join(missing)}): "
+            "run without --resume first, or point --output_dir at an earlier run"
+        )
+    return last
 
 
 def validate(cfg: TrainOnPolicyConfig) -> None:
     if cfg.env is None:
         raise ValueError("--env.type is required (e.g. --env.type=metaworld --env.task=metaworld-reach-v3)")
-    if not cfg.policy.path:
+    if not cfg.policy.path and not cfg.resume:
         raise ValueError("--policy.path is required (a LeRobot policy checkpoint)")
     if cfg.critic.type not in CRITIC_TYPES:
         raise ValueError(f"--critic.type must be one of {CRITIC_TYPES}, got {cfg.critic.type!r}")
@@ -377,8 +406,10 @@ def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
     from lerobot_wcm.rl.rollouts import load_policy
 
     validate(cfg)
+    resume_dir = resume_checkpoint(cfg)
     torch.manual_seed(cfg.seed)
-    policy, pre, post = load_policy(cfg.policy.path, cfg.device)
+    policy_path = str(resume_dir / "pretrained_model") if resume_dir is not None else cfg.policy.path
+    policy, pre, post = load_policy(policy_path, cfg.device)
     device = next(policy.parameters()).device
     adapter_kw: dict[str, Any] = {"executed_steps": cfg.policy.executed_steps}
     from lerobot.policies.act.configuration_act import ACTConfig
@@ -388,18 +419,32 @@ def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
     else:
         adapter_kw.update(noise_level=cfg.policy.noise_level, num_steps=cfg.policy.num_steps)
     adapter: PolicyAdapter = make_adapter(policy, **adapter_kw)  # refuses policies with no log-prob
+    if resume_dir is not None and (resume_dir / "adapter.safetensors").is_file():
+        from safetensors.torch import load_file
+
+        params = dict(adapter.named_parameters())
+        with torch.no_grad():
+            for name, value in load_file(str(resume_dir / "adapter.safetensors")).items():
+                params[name].copy_(value)
 
     env_pre, env_post = make_env_pre_post_processors(cfg.env, policy.config)
     vec = make_vector_env(cfg.env, cfg.num_envs, cfg.use_async_envs, cfg.max_episode_steps)
     try:
-        stats, critic = _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm)
+        stats, critic = _train(
+            cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir
+        )
         return (stats, adapter, critic) if return_models else stats
     finally:
         vec.close()
 
 
-def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm):
+def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir=None):
     n, steps = cfg.num_envs, cfg.rollout_steps
+    start, env_steps = 0, 0
+    if resume_dir is not None:
+        state = json.loads((resume_dir / "training_state" / "train_state.json").read_text())
+        start, env_steps = int(state["iteration"]), int(state["env_steps"])
+        logger.info("Resuming from %s at iteration %d (%d env steps)", resume_dir, start, env_steps)
     env_dim = int(np.prod(vec.single_action_space.shape))
     if env_dim != adapter.action_dim:
         raise ValueError(
@@ -407,8 +452,8 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
             f"policy outputs {adapter.action_dim}-D actions (its output_features['action'])."
         )
     pipe = Pipeline(pre, post, env_pre, env_post, _task_strings(vec, n))
-    gen = torch.Generator(device=device).manual_seed(cfg.seed)
-    obs, _ = vec.reset(seed=cfg.seed)
+    gen = torch.Generator(device=device).manual_seed(cfg.seed + start)
+    obs, _ = vec.reset(seed=cfg.seed + start)
 
     use_adapter = cfg.critic.features == "auto" and adapter.feature_dim is not None
 
@@ -424,27 +469,33 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
     exec_steps = adapter.executed_steps
     pred_dim = exec_steps * adapter.action_dim
     ckw = critic_kwargs(cfg.critic)
-    if cfg.critic.path:
-        critic = load_onpolicy_critic(cfg.critic.path, str(device))
+    critic_path = str(resume_dir / "critic") if resume_dir is not None else cfg.critic.path
+    if critic_path:
+        critic = load_onpolicy_critic(critic_path, str(device))
         if critic.feature_dim != feature_dim:
             raise ValueError(
-                f"The critic at {cfg.critic.path} reads {critic.feature_dim}-D features, but this policy's "
+                f"The critic at {critic_path} reads {critic.feature_dim}-D features, but this policy's "
                 f"critic features are {feature_dim}-D: a critic whose features do not match the policy's."
             )
         if critic.action_dim is not None and critic.action_dim != pred_dim:
             raise ValueError(
-                f"The critic at {cfg.critic.path} reads {critic.action_dim}-D executed chunks, but this "
+                f"The critic at {critic_path} reads {critic.action_dim}-D executed chunks, but this "
                 f"policy executes {exec_steps} x {adapter.action_dim} = {pred_dim}."
             )
     else:
         critic = make_critic(cfg.critic.type, feature_dim, pred_dim, **ckw).to(device)
-    ckw = critic_kwargs(cfg.critic) if not cfg.critic.path else json.loads(
-        (Path(cfg.critic.path) / CRITIC_CONFIG).read_text())["kwargs"]  # fmt: skip
+    ckw = critic_kwargs(cfg.critic) if not critic_path else json.loads(
+        (Path(critic_path) / CRITIC_CONFIG).read_text())["kwargs"]  # fmt: skip
     k = critic.history
     stream = critic.streaming(n)
     pol_params = [p for p in adapter.parameters() if p.requires_grad]
     opt_pol = torch.optim.AdamW(pol_params, lr=cfg.policy.lr)
     opt_critic = torch.optim.AdamW(critic.parameters(), lr=cfg.critic.lr)
+    if resume_dir is not None:
+        from lerobot.optim.optimizers import load_optimizer_state
+
+        opt_dir = resume_dir / "training_state" / "optimizers"
+        load_optimizer_state({"policy": opt_pol, "critic": opt_critic}, opt_dir)
     out = Path(cfg.output_dir) if cfg.output_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -459,11 +510,13 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
     tail_first = torch.zeros(n, k - 1, dtype=torch.bool, device=device)
     ep_return = np.zeros(n)
     ep_success = np.zeros(n, dtype=bool)
-    env_steps = 0
     history_stats: list[dict[str, float]] = []
     batch_next = first_batch
 
-    for it in tqdm(range(1, cfg.iterations + 1), desc="ppo", disable=None):
+    if start >= cfg.iterations:
+        logger.warning("Checkpoint at iteration %d >= --iterations=%d: nothing to do", start, cfg.iterations)
+    for it in tqdm(range(start + 1, cfg.iterations + 1), desc="ppo", initial=start, total=cfg.iterations,
+                   disable=None):  # fmt: skip
         t0 = time.perf_counter()
         batches, samples = [], []
         feats = torch.zeros(steps, n, feature_dim, device=device)
