@@ -137,7 +137,8 @@ def resume_checkpoint(cfg: TrainOnPolicyConfig) -> Path | None:
     """``output_dir/checkpoints/last`` for ``--resume=true`` (refused without one); None otherwise.
     A fresh run refuses an output_dir that already holds files, as lerobot-train does."""
     if not cfg.resume:
-        if cfg.output_dir is not None and Path(cfg.output_dir).is_dir() and any(Path(cfg.output_dir).iterdir()):
+        out = None if cfg.output_dir is None else Path(cfg.output_dir)
+        if out is not None and out.is_dir() and any(out.iterdir()):
             raise FileExistsError(
                 f"--output_dir={cfg.output_dir} already holds a run; continue it with --resume=true, "
                 "or choose another --output_dir"
