@@ -470,3 +470,94 @@ def test_resume_without_a_checkpoint_is_refused(tmp_path):
     with pytest.raises(FileExistsError, match="already holds a run; continue it with --resume=true"):
         T.train(_toy_cfg(policy_path, tmp_path / "earlier", 1))
     assert (tmp_path / "earlier" / "logs.jsonl").read_text() == "{}\n"
+
+
+# ----------------------------------------------------------------- accelerate launch: 2 CPU processes (gloo)
+
+# Each rank's entry point: registers the toy env (by importing this module), records the weights it ends
+# with, then runs the CLI as `accelerate launch -m lerobot_wcm.cli train-onpolicy ...` would.
+_LAUNCHER = '''
+import hashlib, json, os, sys
+from pathlib import Path
+
+import test_onpolicy_train  # noqa: F401  (registers --env.type=wcm_test_toy)
+from lerobot_wcm.rl.onpolicy import train as T
+
+real_train = T._train
+
+
+def spy_train(*args):
+    stats, critic = real_train(*args)
+    state = {**{"adapter." + k: v for k, v in args[4].state_dict().items()},
+             **{"critic." + k: v for k, v in critic.state_dict().items()}}
+    hashes = {k: hashlib.sha256(v.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
+              for k, v in state.items()}
+    dump = Path(os.environ["WCM_TEST_DUMP"]) / f"rank{os.environ['RANK']}.json"
+    dump.write_text(json.dumps({"hashes": hashes, "stats": stats}))
+    return stats, critic
+
+
+T._train = spy_train
+from lerobot_wcm.cli import main
+
+main(sys.argv[1:])
+'''
+
+
+def _sha(t: torch.Tensor) -> str:
+    import hashlib
+
+    return hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest()
+
+
+def test_accelerate_launch_two_cpu_processes(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from safetensors.torch import load_file
+
+    policy_path = _save_act(tmp_path / "act", policy_type="weighted_act", image=False)
+    out, dumps = tmp_path / "out", tmp_path / "dumps"
+    dumps.mkdir()
+    launcher = tmp_path / "launch.py"
+    launcher.write_text(_LAUNCHER)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    # `--multi_gpu` starts the ranks through torchrun; `--device=cpu` makes their Accelerator use gloo
+    # (accelerate's own `--cpu` flag would start one process only).
+    cmd = [
+        str(Path(sys.executable).parent / "accelerate"), "launch", "--multi_gpu", "--num_processes=2",
+        "--num_machines=1", "--mixed_precision=no", "--dynamo_backend=no", f"--main_process_port={port}",
+        str(launcher), "train-onpolicy", "--env.type=wcm_test_toy", "--env.succeed_at=3",
+        f"--policy.path={policy_path}", "--device=cpu", "--critic.type=wcm", "--critic.dim=16",
+        "--critic.n_heads=2", "--critic.n_layers=1", "--num_envs=2", "--rollout_steps=4", "--iterations=2",
+        "--update_epochs=1", f"--output_dir={out}",
+    ]  # fmt: skip
+    pythonpath = os.pathsep.join(p for p in (str(Path(__file__).parent), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "WCM_TEST_DUMP": str(dumps), "PYTHONPATH": pythonpath, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+
+    rank0, rank1 = (json.loads((dumps / f"rank{r}.json").read_text()) for r in (0, 1))
+    # The gradients were averaged: both ranks end with the same policy, log_std and critic, bit for bit.
+    assert rank0["hashes"] == rank1["hashes"]
+    # Stats over both ranks' envs (2 ranks x 2 envs, each 2 episodes of 3 env steps per iteration), the
+    # same on every rank; only the main process wrote logs and one checkpoint.
+    assert rank0["stats"] == rank1["stats"]
+    lines = [json.loads(x) for x in (out / "logs.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [1, 2]
+    assert [x["episodes"] for x in lines] == [8, 8] and [x["env_steps"] for x in lines] == [24, 48]
+    assert all(x["success_rate"] == 1.0 for x in lines)
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["last"]
+    # The checkpoint holds those weights, and training changed them.
+    last = out / "checkpoints" / "last"
+    trained = load_file(str(last / "pretrained_model" / "model.safetensors"))
+    initial = load_file(str(policy_path / "model.safetensors"))
+    assert any(not torch.equal(trained[k], initial[k]) for k in trained)
+    for k, v in trained.items():
+        assert _sha(v) == rank1["hashes"][f"adapter.policy.{k}"], k
+    assert _sha(load_file(str(last / "adapter.safetensors"))["log_std"]) == rank1["hashes"]["adapter.log_std"]
+    for k, v in load_file(str(last / "critic" / "model.safetensors")).items():
+        assert _sha(v) == rank1["hashes"][f"critic.{k}"], k

@@ -36,6 +36,15 @@ decision (``--critic.features=state``); a policy with neither is refused.
 tqdm, and ``output_dir/logs.jsonl`` (one line of stats per iteration). ``--resume=true`` (same
 ``--output_dir``) reloads all of ``checkpoints/last`` and continues the iteration and env-step counts
 up to ``--iterations``; the envs start new episodes and the critic's window history starts empty.
+
+**Several processes**: ``accelerate launch --multi_gpu --num_processes=N -m lerobot_wcm.cli
+train-onpolicy ...`` (with ``--device=cpu``, or on a host without GPUs, the ranks use gloo; accelerate's
+own ``--cpu`` flag starts one process only). Each rank builds its own ``num_envs`` envs, seeded by rank,
+and samples with its own generator; the adapter's and the critic's gradients are averaged across ranks
+(one all-reduce per minibatch, through ``accelerate.Accelerator.reduce``) before clipping, so every rank
+takes the same step; advantages are normalised per rank. Stats are summed (episodes, env steps,
+successes) or averaged (losses) across ranks; only the main process logs and writes checkpoints. A
+single process (no ``WORLD_SIZE`` > 1) creates no Accelerator and runs exactly as before.
 """
 
 from __future__ import annotations
@@ -66,6 +75,7 @@ logger = logging.getLogger(__name__)
 ACTION = "action"
 STATE_KEYS = ("observation.state", "observation.environment_state")
 CRITIC_WEIGHTS, CRITIC_CONFIG = "model.safetensors", "config.json"
+RANK_SEED_STRIDE = 1_000_003  # rank r's envs and sampling generator are seeded cfg.seed + r * stride
 
 
 @dataclass
@@ -367,6 +377,57 @@ def _window_value(critic: OnPolicyCritic, history: list[Tensor], feat: Tensor) -
         return critic.values(x, valid)[0, -1]
 
 
+# ------------------------------------------------------------------------------------------- ranks
+
+
+class Ranks:
+    """The processes of an ``accelerate launch`` run (one ``Accelerator``), or a single process
+    (``accelerator`` None, or one process): then every method is a no-op."""
+
+    def __init__(self, accelerator: Any = None):
+        self.acc = accelerator if accelerator is not None and accelerator.num_processes > 1 else None
+        self.rank = 0 if self.acc is None else self.acc.process_index
+        self.world = 1 if self.acc is None else self.acc.num_processes
+        self.is_main = self.acc is None or self.acc.is_main_process
+
+    def barrier(self) -> None:
+        if self.acc is not None:
+            self.acc.wait_for_everyone()
+
+    def broadcast_params(self, params: list[Tensor]) -> None:
+        """Rank 0's values of ``params`` on every rank (they start identical; this makes it certain)."""
+        if self.acc is not None:
+            with torch.no_grad():
+                for p in params:
+                    torch.distributed.broadcast(p.data, src=0)
+
+    def average_grads(self, params: list[Tensor]) -> None:
+        """Replaces each ``.grad`` with its mean over ranks (one flat all-reduce)."""
+        if self.acc is None:
+            return
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        flat = self.acc.reduce(torch.cat([g.reshape(-1) for g in grads]), reduction="mean")
+        for g, v in zip(grads, flat.split([g.numel() for g in grads]), strict=True):
+            g.copy_(v.view_as(g))
+
+    def reduce(self, values: list[float], reduction: str, device: Any) -> list[float]:
+        if self.acc is None:
+            return values
+        t = torch.tensor(values, dtype=torch.float64, device=device)
+        return self.acc.reduce(t, reduction=reduction).tolist()
+
+
+def make_ranks(cfg: TrainOnPolicyConfig, accelerator: Any = None) -> Ranks:
+    """An Accelerator under ``accelerate launch`` (``WORLD_SIZE`` > 1), as lerobot-train makes it."""
+    if accelerator is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        from accelerate import Accelerator
+
+        accelerator = Accelerator(cpu=cfg.device == "cpu")
+    return Ranks(accelerator)
+
+
 # ------------------------------------------------------------------------------------------- train
 
 
@@ -397,9 +458,10 @@ def _save(cfg, out: Path, tag: str, policy, pre, post, adapter, critic, ckw, opt
     )
 
 
-def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
+def train(cfg: TrainOnPolicyConfig, return_models: bool = False, accelerator: Any = None) -> Any:
     """Run PPO; returns the per-iteration stats (also logged and written to logs.jsonl), and with
-    ``return_models`` ``(stats, adapter, critic)``."""
+    ``return_models`` ``(stats, adapter, critic)``. Under ``accelerate launch`` (or with an
+    ``accelerator`` of several processes) each rank runs this with its own envs."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo envs; must precede the first mujoco import
     from lerobot.envs.factory import make_env_pre_post_processors
     from tqdm import tqdm
@@ -407,10 +469,13 @@ def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
     from lerobot_wcm.rl.rollouts import load_policy
 
     validate(cfg)
+    ranks = make_ranks(cfg, accelerator)
     resume_dir = resume_checkpoint(cfg)
+    ranks.barrier()  # every rank checked output_dir before the main process writes into it
     torch.manual_seed(cfg.seed)
     policy_path = str(resume_dir / "pretrained_model") if resume_dir is not None else cfg.policy.path
-    policy, pre, post = load_policy(policy_path, cfg.device)
+    device_name = cfg.device if cfg.device or ranks.acc is None else str(ranks.acc.device)
+    policy, pre, post = load_policy(policy_path, device_name)
     device = next(policy.parameters()).device
     adapter_kw: dict[str, Any] = {"executed_steps": cfg.policy.executed_steps}
     from lerobot.policies.act.configuration_act import ACTConfig
@@ -432,14 +497,17 @@ def train(cfg: TrainOnPolicyConfig, return_models: bool = False) -> Any:
     vec = make_vector_env(cfg.env, cfg.num_envs, cfg.use_async_envs, cfg.max_episode_steps)
     try:
         stats, critic = _train(
-            cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir
+            cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir, ranks
         )
         return (stats, adapter, critic) if return_models else stats
     finally:
         vec.close()
 
 
-def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir=None):
+def _train(
+    cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm, resume_dir=None, ranks=None
+):
+    ranks = ranks if ranks is not None else Ranks()
     n, steps = cfg.num_envs, cfg.rollout_steps
     start, env_steps = 0, 0
     if resume_dir is not None:
@@ -453,8 +521,9 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
             f"policy outputs {adapter.action_dim}-D actions (its output_features['action'])."
         )
     pipe = Pipeline(pre, post, env_pre, env_post, _task_strings(vec, n))
-    gen = torch.Generator(device=device).manual_seed(cfg.seed + start)
-    obs, _ = vec.reset(seed=cfg.seed + start)
+    rank_seed = cfg.seed + start + ranks.rank * RANK_SEED_STRIDE
+    gen = torch.Generator(device=device).manual_seed(rank_seed)
+    obs, _ = vec.reset(seed=rank_seed)
 
     use_adapter = cfg.critic.features == "auto" and adapter.feature_dim is not None
 
@@ -490,14 +559,16 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
     k = critic.history
     stream = critic.streaming(n)
     pol_params = [p for p in adapter.parameters() if p.requires_grad]
+    critic_params = list(critic.parameters())
+    ranks.broadcast_params(pol_params + critic_params)
     opt_pol = torch.optim.AdamW(pol_params, lr=cfg.policy.lr)
-    opt_critic = torch.optim.AdamW(critic.parameters(), lr=cfg.critic.lr)
+    opt_critic = torch.optim.AdamW(critic_params, lr=cfg.critic.lr)
     if resume_dir is not None:
         from lerobot.optim.optimizers import load_optimizer_state
 
         opt_dir = resume_dir / "training_state" / "optimizers"
         load_optimizer_state({"policy": opt_pol, "critic": opt_critic}, opt_dir)
-    out = Path(cfg.output_dir) if cfg.output_dir is not None else None
+    out = Path(cfg.output_dir) if cfg.output_dir is not None and ranks.is_main else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2, default=str))
@@ -517,7 +588,7 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
     if start >= cfg.iterations:
         logger.warning("Checkpoint at iteration %d >= --iterations=%d: nothing to do", start, cfg.iterations)
     for it in tqdm(range(start + 1, cfg.iterations + 1), desc="ppo", initial=start, total=cfg.iterations,
-                   disable=None):  # fmt: skip
+                   disable=None if ranks.is_main else True):  # fmt: skip
         t0 = time.perf_counter()
         batches, samples = [], []
         feats = torch.zeros(steps, n, feature_dim, device=device)
@@ -528,6 +599,7 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
         firsts = torch.zeros(steps, n, dtype=torch.bool)
         boot = torch.zeros(steps, n)
         finished_returns, finished_success = [], []
+        it_steps = 0  # this rank's env steps this iteration
         adapter.eval()
         critic.eval()
         for t in range(steps):
@@ -550,7 +622,7 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
                 act[paused] = np.nan
                 obs, _, term, trunc, info = vec.step(act)
                 active = ~paused
-                env_steps += int(active.sum())
+                it_steps += int(active.sum())
                 ended = (np.asarray(term) | np.asarray(trunc)) & active
                 succ = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool).copy()
                 if "final_info" in info and ended.any():
@@ -587,6 +659,7 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
             _window_value(critic, [] if first[i] else list(hist[i]), f_last[i]) for i in range(n)
         ]).cpu()  # fmt: skip
         rollout_time = time.perf_counter() - t0
+        env_steps += it_steps if ranks.acc is None else int(ranks.reduce([it_steps], "sum", device)[0])
 
         adv, returns = gae(rewards, values.cpu(), dones, truncs, last_values, boot, cfg.gamma, cfg.lam)
         adv_n = ppo.normalize_advantages(adv)
@@ -622,6 +695,7 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
                     loss_pi = loss_pi - cfg.entropy_coef * ent
                 opt_pol.zero_grad(set_to_none=True)
                 loss_pi.backward()
+                ranks.average_grads(pol_params)
                 st["policy_grad_norm"] = torch.nn.utils.clip_grad_norm_(pol_params, cfg.grad_clip)
                 opt_pol.step()
 
@@ -633,7 +707,8 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
                 )  # fmt: skip
                 opt_critic.zero_grad(set_to_none=True)
                 loss_v.backward()
-                vst["critic_grad_norm"] = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
+                ranks.average_grads(critic_params)
+                vst["critic_grad_norm"] = torch.nn.utils.clip_grad_norm_(critic_params, cfg.grad_clip)
                 opt_critic.step()
                 for key, val in {**st, **vst}.items():
                     stats_acc.setdefault(key, []).append(float(val))
@@ -658,16 +733,19 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
         )
         if hasattr(adapter, "entropy"):
             stats["entropy"] = float(adapter.entropy().detach().mean())
+        if ranks.acc is not None:
+            _reduce_stats(stats, ranks, device, finished_returns, finished_success)
         history_stats.append(stats)
-        logger.info(
-            "iter %d | env_steps %d | success %.3f | return %.3f | value_loss %.4f | ev %.3f | kl %.2e | "
-            "clipfrac %.3f | ratio0 %.6f | entropy %s | %.1f env steps/s", it, env_steps,
-            stats["success_rate"], stats["episode_return"], stats.get("value_loss", math.nan),
-            stats["explained_variance"], stats.get("approx_kl", math.nan),
-            stats.get("clip_fraction", math.nan),
-            stats["first_ratio_mean"], f"{stats['entropy']:.3f}" if "entropy" in stats else "-",
-            stats["env_steps_per_s"],
-        )  # fmt: skip
+        if ranks.is_main:
+            logger.info(
+                "iter %d | env_steps %d | success %.3f | return %.3f | value_loss %.4f | ev %.3f | kl %.2e | "
+                "clipfrac %.3f | ratio0 %.6f | entropy %s | %.1f env steps/s", it, env_steps,
+                stats["success_rate"], stats["episode_return"], stats.get("value_loss", math.nan),
+                stats["explained_variance"], stats.get("approx_kl", math.nan),
+                stats.get("clip_fraction", math.nan),
+                stats["first_ratio_mean"], f"{stats['entropy']:.3f}" if "entropy" in stats else "-",
+                stats["env_steps_per_s"],
+            )  # fmt: skip
         if out is not None:
             with (out / "logs.jsonl").open("a") as fh:
                 fh.write(json.dumps(stats) + "\n")
@@ -676,7 +754,26 @@ def _train(cfg, policy, pre, post, adapter, env_pre, env_post, vec, device, tqdm
             _save(*args)
             if cfg.save_freq and it % cfg.save_freq == 0:
                 _save(cfg, out, f"{it:06d}", *args[3:])
+    ranks.barrier()  # the main process's last checkpoint is written before any rank returns
     return history_stats, critic
+
+
+def _reduce_stats(stats, ranks: Ranks, device, finished_returns, finished_success) -> None:
+    """The stats of all ranks: episodes and success / return totals summed (so the rates are over all
+    ranks' episodes), env steps/s summed, the first-ratio deviation maxed, the rest averaged."""
+    ep, succ, ret = ranks.reduce(
+        [len(finished_returns), float(sum(finished_success)), float(sum(finished_returns))], "sum", device
+    )
+    stats["episodes"] = int(ep)
+    stats["success_rate"] = succ / ep if ep else float("nan")
+    stats["episode_return"] = ret / ep if ep else float("nan")
+    stats["env_steps_per_s"] = ranks.reduce([stats["env_steps_per_s"]], "sum", device)[0]
+    stats["first_ratio_max_abs_dev"] = ranks.reduce([stats["first_ratio_max_abs_dev"]], "max", device)[0]
+    skip = {"iteration", "env_steps", "episodes", "success_rate", "episode_return", "env_steps_per_s",
+            "first_ratio_max_abs_dev"}  # fmt: skip
+    keys = sorted(k for k in stats if k not in skip)
+    for key, value in zip(keys, ranks.reduce([stats[k] for k in keys], "mean", device), strict=True):
+        stats[key] = value
 
 
 def main(argv: list[str] | None = None) -> None:
