@@ -172,6 +172,11 @@ def test_checkpoint_records_the_vla_and_refuses_another(vla, labelled_meta, tmp_
     critic.save_pretrained(tmp_path / "critic")
     saved = json.loads((tmp_path / "critic" / "config.json").read_text())
     assert saved["vla_path"] == str(vla["pi05"]) and saved["vla_fingerprint"] == critic.config.vla_fingerprint
+    # The frozen prefix is hashed once; a dtype change (which changes its bytes) hashes it again.
+    prefix = critic.model.obs_encoder.encoder.backbone
+    assert prefix.fingerprint() is prefix.fingerprint()
+    assert prefix.double().fingerprint() != critic.config.vla_fingerprint
+    assert prefix.float().fingerprint() == critic.config.vla_fingerprint
     card = (tmp_path / "critic" / "README.md").read_text()
     assert f"the prefix of the VLA {vla['pi05']} (frozen, mean pooling)" in card
     reloaded = WCMRewardModel.from_pretrained(tmp_path / "critic").eval()

@@ -46,10 +46,10 @@ def load_vla(path: str, revision: str | None = None) -> Any:
     try:
         config = PreTrainedConfig.from_pretrained(path, revision=revision)
     except (FileNotFoundError, OSError) as e:
-        raise FileNotFoundError(f"--reward_model.vla_path={path!r} is not a LeRobot policy checkpoint (folder or Hub id): {e}") from e
+        raise FileNotFoundError(f"vla_path={path!r} is not a LeRobot policy checkpoint (folder or Hub id): {e}") from e
     if not isinstance(config, PI0Config | PI05Config | SmolVLAConfig):
         raise ValueError(
-            f"--reward_model.vla_path={path!r} holds a {config.type!r} policy; the VLA-prefix encoder reads {SUPPORTED}."
+            f"vla_path={path!r} holds a {config.type!r} policy; the VLA-prefix encoder reads {SUPPORTED}."
         )
     return get_policy_class(config.type).from_pretrained(path, config=config, revision=revision)
 
@@ -167,6 +167,7 @@ class VLAPrefix(nn.Module):
         super()._apply(fn, recurse)
         if self.frozen:
             self.policy._apply(fn, recurse)
+        self._fingerprint = None  # a dtype change changes the bytes that are hashed
         return self
 
     def train(self, mode: bool = True) -> VLAPrefix:
@@ -187,13 +188,22 @@ class VLAPrefix(nn.Module):
 
     def fingerprint(self) -> str:
         """SHA-256 of everything that determines the features: the policy's weights, its
-        preprocessing (steps, their settings and stats) and the pooling."""
+        preprocessing (steps, their settings and stats) and the pooling.
+
+        A frozen prefix's fingerprint is computed once: creating a critic on a prefix cache checks
+        it twice (the critic's recorded VLA, then the cache), and hashing a real π0.5 takes seconds.
+        """
+        if self.frozen and getattr(self, "_fingerprint", None) is not None:
+            return self._fingerprint
         steps = [(type(s).__name__, s.get_config() if hasattr(s, "get_config") else None) for s in self.preprocessor.steps]
         tensors = {f"policy.{k}": v for k, v in self.policy.state_dict().items()}
         for i, step in enumerate(self.preprocessor.steps):
             if hasattr(step, "state_dict"):
                 tensors |= {f"pre{i}.{k}": v for k, v in step.state_dict().items()}
-        return tensors_fingerprint(tensors, [steps, self.pooling, self.cameras, list(self.policy.config.image_features)])
+        fingerprint = tensors_fingerprint(tensors, [steps, self.pooling, self.cameras, list(self.policy.config.image_features)])
+        if self.frozen:
+            self._fingerprint = fingerprint
+        return fingerprint
 
 
 class VLAPrefixEncoder(nn.Module):
