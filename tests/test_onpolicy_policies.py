@@ -187,7 +187,7 @@ def test_features_are_the_vla_prefix_mean(pi):
     torch.testing.assert_close(adapter.rollout(batch, _gen(0)).features, features, rtol=0, atol=0)
     # The critic encoder's own prefix pass and mean pooling on the same loaded policy.
     with torch.no_grad():
-        out, valid, _, _ = prefix_pass(pi.policy, batch)
+        out, valid, _, _, _ = prefix_pass(pi.policy, batch)
     w = valid.float().unsqueeze(-1)
     torch.testing.assert_close(features, (out.float() * w).sum(1) / w.sum(1), rtol=0, atol=1e-5)
 
@@ -200,6 +200,59 @@ def test_rollout_samples_index_and_concatenate(pi):
     assert torch.equal(part.chain[0], b.chain[1]) and torch.equal(
         part.stochastic_index[1], a.stochastic_index[0]
     )
+
+
+# ------------------------------------------------------------------------------- Flow-SDE, SmolVLA
+
+
+@pytest.fixture(scope="module")
+def smolvla(tmp_path_factory):
+    """A tiny stock SmolVLA on a local SmolVLM (tests/tiny_models), loaded as a user loads one."""
+    from tiny_models import save_tiny_smolvla_vla, save_tiny_smolvlm
+
+    from lerobot_wcm.rl.rollouts import load_policy
+
+    root = tmp_path_factory.mktemp("smolvla")
+    path = save_tiny_smolvla_vla(root / "policy", save_tiny_smolvlm(root / "vlm"), cameras=(CAMERA,), num_steps=4)
+    policy, pre, _ = load_policy(str(path), "cpu")
+    return SimpleNamespace(policy=policy, adapter=make_adapter(policy), batch=pre(_obs(2)))
+
+
+def test_smolvla_flow_sde_first_ratio_ode_and_gradients(smolvla):
+    from lerobot_wcm.critic.vla_prefix import prefix_pass
+
+    adapter, policy, batch = smolvla.adapter, smolvla.policy, smolvla.batch
+    assert isinstance(adapter, FlowSDEAdapter) and adapter.num_steps == 4 and not adapter.reads_state
+    sample = adapter.rollout(batch, _gen(0))
+    assert sample.action.shape == (2, 4, 2) and sample.chain.shape == (2, 5, 4, 8)
+    new = adapter.logprob(batch, sample)
+    torch.testing.assert_close(new.detach(), sample.logprob, rtol=0, atol=1e-6)  # the first ratio is 1
+    # The plain ODE is SmolVLA's own sampler; the features are its prefix's image + language mean.
+    noise = torch.randn(2, 4, 8, generator=_gen(3))
+    torch.testing.assert_close(adapter.act(batch, noise=noise.clone()),
+                               policy.predict_action_chunk(batch, noise=noise.clone()), rtol=0, atol=1e-6)  # fmt: skip
+    with torch.no_grad():
+        prefix = prefix_pass(policy, batch)
+    w = prefix.valid.float().unsqueeze(-1)
+    assert not torch.equal(prefix.valid, prefix.pad)  # the state token is in the prefix, not pooled
+    torch.testing.assert_close(sample.features, (prefix.out.float() * w).sum(1) / w.sum(1), rtol=0, atol=1e-5)
+    policy.zero_grad()
+    adapter.chunk_logprob(new).sum().backward()
+    for part in (policy.model.action_out_proj, policy.model.vlm_with_expert.lm_expert, policy.model.state_proj):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters()), part
+    policy.zero_grad()
+
+
+def test_smolvla_settings_that_change_the_sampler_are_refused(smolvla):
+    policy = smolvla.policy
+    for field_name, match in (("use_cache", "use_cache=True"), ("adapt_to_pi_aloha", "adapt_to_pi_aloha")):
+        old = getattr(policy.config, field_name)
+        setattr(policy.config, field_name, not old)
+        try:
+            with pytest.raises(ValueError, match=match):
+                make_adapter(policy)
+        finally:
+            setattr(policy.config, field_name, old)
 
 
 # --------------------------------------------------------------------------------------- Gaussian
@@ -299,14 +352,11 @@ def test_make_adapter_takes_recap_subclasses_and_refuses_guided_sampling(tiny_pi
         make_adapter(policy)
 
 
-@pytest.mark.parametrize("policy_type", ["diffusion", "vqbet", "smolvla"])
+@pytest.mark.parametrize("policy_type", ["diffusion", "vqbet"])
 def test_make_adapter_refuses_policies_without_a_log_prob(policy_type):
     from lerobot.policies.factory import make_policy_config
 
     policy = SimpleNamespace(config=make_policy_config(policy_type, device="cpu"))
-    match = (
-        "not built yet" if policy_type == "smolvla" else f"{policy_type!r}.*no stochastic head or log-prob"
-    )
-    with pytest.raises(ValueError, match=match) as err:
+    with pytest.raises(ValueError, match=f"{policy_type!r}.*no stochastic head or log-prob") as err:
         make_adapter(policy)
-    assert "pi0" in str(err.value) and "act" in str(err.value)
+    assert "pi0" in str(err.value) and "smolvla" in str(err.value) and "act" in str(err.value)

@@ -264,6 +264,41 @@ def test_success_ends_episodes_mid_chunk_with_a_sparse_reward(tmp_path, critic_t
     assert _Toy.steps_done == 24
 
 
+def test_wandb_logs_every_iteration_when_enabled(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    policy_path = _save_act(tmp_path / "act", image=False)
+    out = tmp_path / "out"
+    T.main([f"--policy.path={policy_path}", "--env.type=wcm_test_toy", "--critic.type=mlp",
+            "--critic.hidden_sizes=[8]", "--num_envs=1", "--rollout_steps=2", "--iterations=2", "--update_epochs=1",
+            f"--output_dir={out}", "--wandb.enable=true", "--wandb.mode=offline", "--wandb.project=wcm-test"])  # fmt: skip
+    __import__("wandb").teardown()  # the wandb service writes the run file asynchronously; flush it
+    runs = list((out / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(runs) == 1
+    logged = [json.loads(x) for x in (out / "logs.jsonl").read_text().splitlines()]
+    history = _wandb_history(runs[0])
+    assert [h["train/iteration"] for h in history] == [1, 2]
+    assert [h["_step"] for h in history] == [x["env_steps"] for x in logged]  # logged at the env-step count
+    assert [h["train/success_rate"] for h in history] == [x["success_rate"] for x in logged]
+
+
+def _wandb_history(path: Path) -> list[dict]:
+    """The history rows of an offline wandb run file (its records are protobufs)."""
+    from wandb.proto import wandb_internal_pb2
+    from wandb.sdk.internal import datastore
+
+    store = datastore.DataStore()
+    store.open_for_scan(str(path))
+    rows = []
+    while (data := store.scan_data()) is not None:
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(data)
+        if record.WhichOneof("record_type") == "history":
+            row = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in record.history.item}
+            rows.append({**row, "_step": record.history.step.num})
+    return rows
+
+
 def test_time_limit_truncates_mid_chunk_and_bootstraps(tmp_path):
     policy_path = _save_act(tmp_path / "act", image=False)
     cfg = T.TrainOnPolicyConfig(

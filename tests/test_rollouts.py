@@ -67,7 +67,7 @@ def no_simulation(monkeypatch) -> None:
     def rollout(*args, **kwargs):
         raise AssertionError("an episode was simulated before the bad input was refused")
 
-    monkeypatch.setattr(mw, "_rollout", rollout)
+    monkeypatch.setattr(rollouts, "_run_batch", rollout)
 
 
 def _assert_replays(root: Path, report: dict) -> None:
@@ -144,6 +144,24 @@ def test_evaluate_policy_is_deterministic_and_resets_the_policy(collected, polic
     assert len(resets) == 2  # once per episode: no action queue leaks into the next one
 
 
+def test_vector_env_rollouts_equal_sequential_ones(collected, policy, tmp_path):
+    """The same seeds with 2 envs side by side (and a last batch of 1, padded) give the same episodes."""
+    root, report = collected
+    sequential = rollouts.evaluate_policy(policy, [TASK], 3, seed=0, **SIM)
+    side_by_side = rollouts.collect_rollouts(_cfg(policy, tmp_path / "vec", episodes=3, num_envs=2))
+    assert sequential["rollouts"][:2] == report["rollouts"]  # evaluation and collection agree
+    for a, b in zip(sequential["rollouts"], side_by_side["rollouts"], strict=True):
+        assert (a["reset_id"], a["success"], a["length"]) == (b["reset_id"], b["success"], b["length"])
+        np.testing.assert_array_equal(a["rand_vec"], b["rand_vec"])
+    frames_seq, frames_vec = _episodes(_frames(root)), _episodes(_frames(tmp_path / "vec"))
+    for ep_a, ep_b in zip(frames_seq.values(), list(frames_vec.values())[:2], strict=True):
+        # A batch of 2 runs ACT's matmuls at another batch size: equal up to float rounding.
+        np.testing.assert_allclose(_col(ep_a, "action"), _col(ep_b, "action"), atol=1e-5)
+        np.testing.assert_allclose(_col(ep_a, "observation.state"), _col(ep_b, "observation.state"), atol=1e-5)
+    with pytest.raises(ValueError, match="--num_envs must be >= 1"):
+        rollouts.collect_rollouts(_cfg(policy, None, num_envs=0))
+
+
 def test_cli_prints_success_rates_without_writing(policy, tmp_path, monkeypatch, capsys):
     from lerobot_wcm.cli import main
 
@@ -158,11 +176,17 @@ def test_cli_prints_success_rates_without_writing(policy, tmp_path, monkeypatch,
 def test_successful_policy_stops_at_first_success(policy, tmp_path, monkeypatch):
     from metaworld.policies import SawyerButtonPressV3Policy
 
-    # The scripted expert in place of the network: the same loop, with successes to record.
-    monkeypatch.setattr(rollouts, "_policy_actor", lambda *args: mw._scripted(SawyerButtonPressV3Policy()))
+    # The scripted expert in place of the network (reading each env's raw observation): the same
+    # vector-env loop, with successes to record, two envs side by side.
+    expert = SawyerButtonPressV3Policy()
+
+    def actor(policy, pipe):
+        return lambda obs, vec: np.stack([expert.get_action(raw) for raw in vec.get_attr("raw_obs")])
+
+    monkeypatch.setattr(rollouts, "_policy_actor", actor)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        report = rollouts.collect_rollouts(_cfg(policy, tmp_path / "expert"))
+        report = rollouts.collect_rollouts(_cfg(policy, tmp_path / "expert", episodes=3, num_envs=2))
     assert report["overall"]["success_rate"] == 1.0
     assert report["overall"]["mean_length"] < MAX_STEPS
     _assert_replays(tmp_path / "expert", report)

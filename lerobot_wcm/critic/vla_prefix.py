@@ -19,7 +19,7 @@ critic checkpoint records the VLA (path, revision, fingerprint) instead of holdi
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -60,11 +60,19 @@ def mean_pool(out: Tensor, valid: Tensor) -> Tensor:
     return (out * weight).sum(1) / weight.sum(1).clamp(min=1.0)
 
 
-def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) -> tuple[Tensor, Tensor, list, Any]:
+class Prefix(NamedTuple):
+    """What :func:`prefix_pass` returns."""
+
+    out: Tensor  # [N, S, D] the VLM output
+    valid: Tensor  # [N, S] the valid image and language tokens (what the critic pools)
+    spans: list[tuple[int, int]]  # each image's image tokens, in the policy's camera order
+    pad: Tensor  # [N, S] the prefix's padding mask, which its denoise_step reads (SmolVLA: + state)
+    cache: Any  # the KV cache its denoise_step reads (with use_cache), else None
+
+
+def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) -> Prefix:
     """The policy's own prefix pass (as its sample_actions runs it, which LeRobot 0.6.1 keeps inline
-    under no_grad), on a batch its preprocessor made: the VLM output [N, S, D], the mask [N, S] of
-    the valid image and language tokens, each image's span of image tokens (in the policy's camera
-    order) and, with `use_cache`, the KV cache its denoise_step reads. The one place that knows each
+    under no_grad), on a batch its preprocessor made (:class:`Prefix`). The one place that knows each
     type's prefix layout; the critic's encoder and the on-policy adapters both call it."""
     from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -100,7 +108,7 @@ def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) 
         valid = torch.zeros_like(pad)
         for a, b in [*spans, (lang_start, lang_end)]:
             valid[:, a:b] = pad[:, a:b]
-        return out, valid, spans, past_key_values if use_cache else None
+        return Prefix(out, valid, spans, pad, past_key_values if use_cache else None)
     images, img_masks = policy._preprocess_images(batch)  # noqa: SLF001  the policy's own resize-with-pad
     embs, pad, att = model.embed_prefix(images, img_masks, tokens, masks)
     mask_4d = prepare_attention_masks_4d(make_att_2d_masks(pad, att))
@@ -114,7 +122,8 @@ def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) 
         use_cache=use_cache,
     )
     per_image = (embs.shape[1] - tokens.shape[1]) // len(images)  # images come first, then language
-    return out, pad, [(i * per_image, (i + 1) * per_image) for i in range(len(images))], past_key_values
+    spans = [(i * per_image, (i + 1) * per_image) for i in range(len(images))]
+    return Prefix(out, pad, spans, pad, past_key_values)
 
 
 class VLAPrefix(nn.Module):
@@ -180,7 +189,7 @@ class VLAPrefix(nn.Module):
         device = next(self.policy.parameters()).device
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
             batch = self.preprocessor({**{k: v.to(device) for k, v in frames.items()}, "task": list(tasks)})
-            out, valid, spans, _ = prefix_pass(self.policy, batch)
+            out, valid, spans, _, _ = prefix_pass(self.policy, batch)
         out = out.float()
         if self.pooling == "mean":
             return mean_pool(out, valid).unsqueeze(1)

@@ -2,11 +2,14 @@
 
     lerobot-wcm collect-rollouts --policy=PATH_OR_HUB_ID --tasks='[drawer-open-v3,button-press-v3]' \
         --episodes=10 [--seed=0] [--image_size=64] [--camera=corner2] [--max_steps=60] \
-        [--action_repeat=4] [--device=cuda] --output_dir=PATH [--repo_id=local/wcm_rollouts] \
+        [--action_repeat=4] [--num_envs=8] [--device=cuda] --output_dir=PATH [--repo_id=local/wcm_rollouts] \
         [--merge_with.repo_id=REPO --merge_with.root=PATH]
 
 The rollout half of the off-policy loop (train critic -> label advantages -> update policy ->
-collect rollouts -> repeat). Episodes are recorded exactly like the MetaWorld generator's
+collect rollouts -> repeat). The episodes run in LeRobot's env factory: ``--env.type=metaworld_wcm``
+(`lerobot_wcm.envs.metaworld`) with ``obs_type=pixels_agent_pos``, ``--num_envs`` side by side in a
+gymnasium vector env, observations and actions through the path ``lerobot-eval`` uses
+(`lerobot_wcm.envs.vector.Pipeline`). They are recorded exactly like the MetaWorld generator's
 (`lerobot_wcm.data.datagen.metaworld`): same env, camera, image flip, 4-D current-frame proprioception,
 action hold and env-true `next.success`, ending at the first success or `max_steps`. Their episode
 kind is "rollout", so they merge with generated data and go through `label-returns` unchanged.
@@ -17,8 +20,9 @@ Seeds: episode i of a task starts from the reset state drawn from
 generator never uses, so rollouts never reuse its reset states, and keying on the task name (not
 its position in --tasks) gives a task the same resets whatever else is evaluated. The reset_id
 column is a 56-bit hash of that key: unique across tasks, seeds and collection rounds, and shared
-only by rollouts from the same reset state. Torch is seeded from it at each episode start, so
-stochastic policies are reproducible too.
+only by rollouts from the same reset state. Torch is seeded from the first episode's reset_id at each
+batch start, so stochastic policies are reproducible for a given --num_envs (and a deterministic policy
+gives the same episodes whatever --num_envs is, up to float rounding of batched matmuls).
 
 Success rates per task and overall go to stdout and to meta/wcm_rollouts.json. With --merge_with
 the output is a new dataset: the previous episodes first, then the rollouts (the previous
@@ -38,7 +42,7 @@ import json
 import shutil
 import tempfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -82,6 +86,10 @@ class CollectRolloutsConfig(HubFlags):
     merge_with: DatasetSource | None = None
     # Where the policy runs; None keeps its saved device.
     device: str | None = None
+    # Envs run side by side (LeRobot's env factory, one vector env per task): episodes i..i+num_envs-1
+    # of a task run as one batch. The episodes do not depend on it for a deterministic policy.
+    num_envs: int = 1
+    use_async_envs: bool = False
 
 
 def _sim_config(cfg: CollectRolloutsConfig) -> mw.MetaWorldGenConfig:
@@ -94,6 +102,8 @@ def _validate(cfg: CollectRolloutsConfig) -> None:
     mw._validate(_sim_config(cfg))
     if cfg.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+    if cfg.num_envs < 1:
+        raise ValueError(f"--num_envs must be >= 1, got {cfg.num_envs}")
     repeated = sorted({t for t in cfg.tasks if cfg.tasks.count(t) > 1})
     if repeated:
         # Resets are keyed on the task name, so a repeat would record the same episodes again.
@@ -146,20 +156,22 @@ def load_policy(name_or_path: str, device: str | None = None) -> tuple[Any, Any,
     return policy, pre, post
 
 
-def _policy_actor(policy: Any, pre: Any, post: Any, image_key: str, instruction: str) -> mw.Actor:
-    """The policy as a generator actor: one `select_action` per recorded frame."""
+def env_config(cfg: CollectRolloutsConfig, task: str) -> Any:
+    """The ``--env.type=metaworld_wcm`` config that records what the generator records."""
+    from lerobot_wcm.envs.metaworld import MetaWorldWCMEnv
+
+    return MetaWorldWCMEnv(task=task, action_repeat=cfg.action_repeat, episode_length=cfg.max_steps,
+                           obs_type="pixels_agent_pos", image_size=cfg.image_size, camera=cfg.camera)  # fmt: skip
+
+
+def _policy_actor(policy: Any, pipe: Any) -> Callable[[dict, Any], np.ndarray]:
+    """The policy on a vector env's observation: one batched ``select_action`` -> [N, 4] env actions."""
     import torch
 
-    def act(obs: np.ndarray, image: np.ndarray | None) -> np.ndarray:
-        # The batch LeRobot's eval builds from an env observation: float CHW images in [0, 1].
-        batch = {
-            image_key: torch.from_numpy(image).permute(2, 0, 1).float().div(255.0).unsqueeze(0),
-            STATE_KEY: torch.from_numpy(mw.proprio(obs)).unsqueeze(0),
-            "task": [instruction],
-        }
+    def act(obs: dict, vec: Any) -> np.ndarray:
         with torch.inference_mode():
-            action = post(policy.select_action(pre(batch)))
-        return action.squeeze(0).float().cpu().numpy()
+            action = policy.select_action(pipe.batch(obs))
+        return pipe.actions(action.unsqueeze(1))[:, 0]
 
     return act
 
@@ -175,24 +187,57 @@ def _reset_id(key: list[int]) -> int:
 def _rollouts(
     cfg: CollectRolloutsConfig, policy: Any, pre: Any, post: Any
 ) -> Iterator[tuple[str, int, np.ndarray, mw._Rollout]]:
-    """(task, reset_id, rand_vec, rollout) for every episode, task by task."""
+    """(task, reset_id, rand_vec, rollout) for every episode, task by task, ``num_envs`` at a time."""
     import torch
+    from lerobot.envs.factory import make_env_pre_post_processors
 
-    try:
-        for task in cfg.tasks:
-            env = mw._get_env(task, cfg.camera, cfg.image_size)
-            actor = _policy_actor(policy, pre, post, mw.image_key(cfg.camera), mw.task_instruction(task))
-            for i in range(cfg.episodes):
-                key = _reset_key(cfg.seed, task, i)
-                reset_id = _reset_id(key)
-                rand_vec = mw._draw_reset(env, np.random.default_rng(key))
-                obs = mw._reset(env, rand_vec, cfg.max_steps * cfg.action_repeat)
-                policy.reset()  # drops the previous episode's action queue / observation history
-                torch.manual_seed(reset_id)
-                rollout = mw._rollout(env, obs, actor, cfg.max_steps, cfg.action_repeat, cfg.camera)
-                yield task, reset_id, rand_vec, rollout
-    finally:
-        mw._close_envs()
+    from lerobot_wcm.envs.vector import Pipeline, make_vector_env
+
+    for task in cfg.tasks:
+        env_cfg = env_config(cfg, task)
+        n = min(cfg.num_envs, cfg.episodes)
+        vec = make_vector_env(env_cfg, n, cfg.use_async_envs)
+        try:
+            env_pre, env_post = make_env_pre_post_processors(env_cfg, policy.config)
+            actor = _policy_actor(policy, Pipeline(pre, post, env_pre, env_post, [mw.task_instruction(task)] * n))
+            for start in range(0, cfg.episodes, n):
+                keys = [_reset_key(cfg.seed, task, i) for i in range(start, min(start + n, cfg.episodes))]
+                # A last, smaller batch pads with its own last episode; the copies are not recorded.
+                vec.set_attr("reset_key", keys + [keys[-1]] * (n - len(keys)))
+                obs, _ = vec.reset()
+                rand_vecs = vec.get_attr("rand_vec")
+                policy.reset()  # drops the previous batch's action queue / observation history
+                torch.manual_seed(_reset_id(keys[0]))
+                for i, ro in enumerate(_run_batch(vec, obs, actor, cfg.max_steps, cfg.camera)[: len(keys)]):
+                    yield task, _reset_id(keys[i]), np.asarray(rand_vecs[i]), ro
+        finally:
+            vec.close()
+
+
+def _run_batch(vec: Any, obs: dict, actor: Callable, max_steps: int, camera: str) -> list[mw._Rollout]:
+    """Step every env until its episode ends (a success, or ``max_steps``); an ended env is held
+    (ChunkGate) while the others go on. Frame t records o_t, a_t and the env's success after a_t."""
+    n = vec.num_envs
+    out = [mw._Rollout([], [], [], []) for _ in range(n)]
+    running = np.ones(n, dtype=bool)
+    for _ in range(max_steps):
+        action = np.asarray(actor(obs, vec), dtype=np.float32)
+        for i in np.flatnonzero(running):
+            out[i].images.append(obs["pixels"][camera][i])
+            out[i].states.append(np.asarray(obs["agent_pos"][i], dtype=np.float32))
+            out[i].actions.append(np.clip(action[i], -1.0, 1.0))
+        action[~running] = np.nan
+        obs, _, terminated, truncated, info = vec.step(action)
+        ended = (np.asarray(terminated) | np.asarray(truncated)) & running
+        success = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+        if ended.any() and "final_info" in info:  # SAME_STEP autoreset: the ended episode's own info
+            success = np.where(ended, np.asarray(info["final_info"]["is_success"], dtype=bool), success)
+        for i in np.flatnonzero(running):
+            out[i].successes.append(bool(success[i]))
+        running &= ~ended
+        if not running.any():
+            break
+    return out
 
 
 def _summary(episodes: list[dict]) -> dict:

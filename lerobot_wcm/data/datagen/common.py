@@ -32,7 +32,7 @@ class Episode:
     state: np.ndarray  # [T, S] float32
     action: np.ndarray  # [T, A] float32
     success: np.ndarray  # [T] bool, the environment's own success signal
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # more per-frame features, key -> [T, D]
 
     def __len__(self) -> int:
         return len(self.action)
@@ -89,6 +89,7 @@ def write_dataset(
             kind_code = ALL_EPISODE_KINDS.index(ep.kind)
             for t in range(len(ep)):
                 frame = {key: ep.images[key][t] for key in ep.images}
+                frame.update({key: np.asarray(arr[t], dtype=np.float32) for key, arr in ep.extra.items()})
                 frame.update(
                     {
                         "observation.state": ep.state[t].astype(np.float32),

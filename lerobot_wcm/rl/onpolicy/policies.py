@@ -22,9 +22,9 @@ rollout and the update must compute the same function (ACT's dropout and its VAE
 train-mode only), and π's prefix KV-cache pass needs ``use_cache``, which Hugging Face layers turn off
 under gradient checkpointing in train mode.
 
-**Flow-SDE for π0 / π0.5** (:class:`FlowSDEAdapter`; DESIGN §7, :mod:`.flow_sde`). Per call the
-prefix (images and language; π0's state goes to the suffix) runs once through the VLM with
-``use_cache=True``, exactly as ``sample_actions`` does; the velocity handed to
+**Flow-SDE for π0 / π0.5 / SmolVLA** (:class:`FlowSDEAdapter`; DESIGN §7, :mod:`.flow_sde`). Per call
+the prefix (images and language, SmolVLA's state too; π0's state goes to the suffix) runs once through
+the VLM with ``use_cache=True``, exactly as ``sample_actions`` does; the velocity handed to
 :func:`.flow_sde.sample_chain` / :func:`.flow_sde.recompute_logprob` is the same closure over the
 policy's own ``denoise_step`` that ``sample_actions`` hands to ``euler_integrate``, and :meth:`act` is
 ``euler_integrate`` itself. LeRobot 0.6.1 exposes no method for the prefix KV pass (it is inline in
@@ -56,8 +56,8 @@ from lerobot_wcm.rl.onpolicy import flow_sde, ppo
 
 ACTION = "action"  # lerobot.utils.constants.ACTION
 SUPPORTED = (
-    "flow-matching π0 (pi0) and π0.5 (pi05) through Flow-SDE, and ACT (act, weighted_act) through a "
-    "learned Gaussian, or policies built on them such as recap_pi0 / recap_pi05"
+    "flow-matching π0 (pi0), π0.5 (pi05) and SmolVLA (smolvla) through Flow-SDE, and ACT (act, "
+    "weighted_act) through a learned Gaussian, or policies built on them such as recap_pi0 / recap_pi05"
 )
 
 
@@ -161,13 +161,14 @@ class PolicyAdapter(nn.Module):
 
 
 class FlowSDEAdapter(PolicyAdapter):
-    """Flow-SDE over a π0 / π0.5 policy's own denoiser: one stochastic denoising step per rollout.
+    """Flow-SDE over a π0 / π0.5 / SmolVLA policy's own denoiser: one stochastic denoising step per rollout.
 
     Args:
-        policy: a loaded PI0Policy / PI05Policy (or a subclass, e.g. RECAP's with ``cfg_beta=1``).
+        policy: a loaded PI0Policy / PI05Policy / SmolVLAPolicy (or a subclass, e.g. RECAP's with
+            ``cfg_beta=1``).
         noise_level: Flow-SDE's a in σ_t = a·sqrt(t/(1 − t)) (RLinf: 0.5).
-        num_steps: denoising steps N (default the policy's ``num_inference_steps``, which
-            ``lerobot-eval`` uses too); ≥ 2, since the last step is never stochastic.
+        num_steps: denoising steps N (default the policy's ``num_inference_steps``, SmolVLA's
+            ``num_steps``, which ``lerobot-eval`` uses too); ≥ 2, since the last step is never stochastic.
         executed_steps: actions per chunk the env executes (default ``n_action_steps``).
     """
 
@@ -180,11 +181,17 @@ class FlowSDEAdapter(PolicyAdapter):
     ):
         from lerobot.policies.pi0.configuration_pi0 import PI0Config
         from lerobot.policies.pi05.configuration_pi05 import PI05Config
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
         config = policy.config
-        if not isinstance(config, PI0Config | PI05Config):
-            raise ValueError(f"FlowSDEAdapter reads π0 / π0.5 policies, got {config.type!r}")
+        if not isinstance(config, PI0Config | PI05Config | SmolVLAConfig):
+            raise ValueError(f"FlowSDEAdapter reads π0 / π0.5 / SmolVLA policies, got {config.type!r}")
         super().__init__(policy, executed_steps)
+        smolvla = isinstance(config, SmolVLAConfig)
+        if smolvla and not config.use_cache:
+            raise ValueError("SmolVLA with use_cache=False re-encodes the prefix per step: set use_cache=True")
+        if smolvla and config.adapt_to_pi_aloha:
+            raise ValueError("adapt_to_pi_aloha re-encodes the sampled actions: set it to False for PPO")
         if policy._rtc_enabled():  # noqa: SLF001
             raise ValueError(
                 "Real-time chunking (rtc_config.enabled) changes the sampler: disable it for PPO"
@@ -195,27 +202,30 @@ class FlowSDEAdapter(PolicyAdapter):
                 "guided one; set --policy.cfg_beta=1 for on-policy RL"
             )
         self.noise_level = float(noise_level)
-        self.num_steps = int(config.num_inference_steps if num_steps is None else num_steps)
+        default_steps = config.num_steps if smolvla else config.num_inference_steps
+        self.num_steps = int(default_steps if num_steps is None else num_steps)
         if self.num_steps < 2:
             raise ValueError(
                 f"Flow-SDE needs num_steps >= 2 (the last step is never stochastic), got {self.num_steps}"
             )
         if noise_level <= 0:
             raise ValueError(f"noise_level must be > 0, got {noise_level}")
-        # π0's denoise_step embeds the state; π0.5's prompt holds it (its preprocessor writes it in).
+        # π0's denoise_step embeds the state; π0.5's prompt and SmolVLA's prefix hold it.
         self.reads_state = isinstance(config, PI0Config)
         self.model_action_dim = int(config.max_action_dim)
-        self.feature_dim = int(policy.model.paligemma_with_expert.paligemma.config.text_config.hidden_size)
+        vlm = policy.model.vlm_with_expert if smolvla else policy.model.paligemma_with_expert.paligemma
+        self.feature_dim = int(vlm.config.text_config.hidden_size)
 
     def _noise_shape(self, bsize: int) -> tuple[int, int, int]:
         return (bsize, self.chunk_size, self.model_action_dim)
 
-    def _prefix(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Any, Tensor | None]:
+    def _prefix(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Any, Tensor | None]:
         """The policy's prefix pass with its KV cache (`vla_prefix.prefix_pass`): the VLM output
-        [B, S, D], the valid-token mask [B, S], the cache and π0's padded state (None for π0.5)."""
-        out, valid, _, past_key_values = prefix_pass(self.policy, batch, use_cache=True)
+        [B, S, D], the valid-token mask [B, S] (pooled), the padding mask [B, S] (denoise_step's),
+        the cache and π0's padded state (None for π0.5 and SmolVLA)."""
+        prefix = prefix_pass(self.policy, batch, use_cache=True)
         state = self.policy.prepare_state(batch) if self.reads_state else None
-        return out, valid, past_key_values, state
+        return prefix.out, prefix.valid, prefix.pad, prefix.cache, state
 
     def _velocity(self, pad_masks: Tensor, past_key_values: Any, state: Tensor | None) -> flow_sde.Denoise:
         """The closure ``sample_actions`` hands to ``euler_integrate``, over the policy's denoise_step."""
@@ -227,7 +237,7 @@ class FlowSDEAdapter(PolicyAdapter):
 
     def denoiser(self, batch: dict[str, Any]) -> flow_sde.Denoise:
         """The policy's velocity function for this batch (prefix computed once), ``(x_t, t [B]) -> v``."""
-        _, pad_masks, past_key_values, state = self._prefix(batch)
+        _, _, pad_masks, past_key_values, state = self._prefix(batch)
         return self._velocity(pad_masks, past_key_values, state)
 
     @torch.no_grad()
@@ -235,7 +245,7 @@ class FlowSDEAdapter(PolicyAdapter):
         """One Flow-SDE sample per row: the noise, the stochastic index and the step's ε, all drawn from
         ``generator`` (on the policy's device; None: torch's global RNG)."""
         with _eval_mode(self.policy):
-            out, pad_masks, past_key_values, state = self._prefix(batch)
+            out, valid, pad_masks, past_key_values, state = self._prefix(batch)
             bsize, device = pad_masks.shape[0], pad_masks.device
             noise = torch.randn(
                 self._noise_shape(bsize), generator=generator, device=device, dtype=torch.float32
@@ -250,7 +260,7 @@ class FlowSDEAdapter(PolicyAdapter):
             logprob=logprob,
             chain=chain,
             stochastic_index=index,
-            features=mean_pool(out.detach().float(), pad_masks),
+            features=mean_pool(out.detach().float(), valid),
         )
 
     def logprob(self, batch: dict[str, Any], sample: RolloutSample) -> Tensor:
@@ -275,7 +285,7 @@ class FlowSDEAdapter(PolicyAdapter):
         from lerobot.policies.common.flow_matching import euler_integrate
 
         with _eval_mode(self.policy):
-            _, pad_masks, past_key_values, state = self._prefix(batch)
+            _, _, pad_masks, past_key_values, state = self._prefix(batch)
             bsize, device = pad_masks.shape[0], pad_masks.device
             if noise is None and generator is not None:
                 noise = torch.randn(
@@ -293,8 +303,8 @@ class FlowSDEAdapter(PolicyAdapter):
         """[B, feature_dim]: the VLM prefix output's mean over valid image and language tokens (=
         ``VLAPrefix(pooling="mean")`` on the same policy, squeezed), detached."""
         with _eval_mode(self.policy):
-            out, pad_masks, _, _ = self._prefix(batch)
-        return mean_pool(out.detach().float(), pad_masks)
+            out, valid, _, _, _ = self._prefix(batch)
+        return mean_pool(out.detach().float(), valid)
 
 
 class GaussianAdapter(PolicyAdapter):
@@ -367,17 +377,14 @@ def make_adapter(policy: nn.Module, **kwargs: Any) -> PolicyAdapter:
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     config = policy.config
-    if isinstance(config, PI0Config | PI05Config):
-        return FlowSDEAdapter(policy, **kwargs)
-    if isinstance(config, ACTConfig):
-        return GaussianAdapter(policy, **kwargs)
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-    if isinstance(config, SmolVLAConfig):
-        raise ValueError(
-            "SmolVLA (smolvla) is a flow-matching policy, but its Flow-SDE adapter is not built yet (its "
-            f"input preparation, prefix and action encoding differ from π's). Supported: {SUPPORTED}."
-        )
+    if isinstance(config, PI0Config | PI05Config | SmolVLAConfig):
+        return FlowSDEAdapter(policy, **kwargs)
+    if callable(getattr(policy, "ppo_adapter", None)):  # a policy that brings its own (openvla_oft's token head)
+        return policy.ppo_adapter(**kwargs)
+    if isinstance(config, ACTConfig):
+        return GaussianAdapter(policy, **kwargs)
     raise ValueError(
         f"Policy {config.type!r} ({type(config).__name__}) is a policy with no stochastic head or log-prob "
         f"that on-policy RL can train. Supported: {SUPPORTED}."

@@ -62,9 +62,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.configs.default import WandBConfig
 from lerobot.envs.configs import EnvConfig
 from torch import Tensor
 
+import lerobot_wcm.envs.metaworld  # noqa: F401  (registers --env.type=metaworld_wcm)
+from lerobot_wcm.envs.vector import Pipeline, make_vector_env, stack_obs, task_strings
 from lerobot_wcm.rl.onpolicy import ppo
 from lerobot_wcm.rl.onpolicy.critics import CRITIC_TYPES, OnPolicyCritic, make_critic
 from lerobot_wcm.rl.onpolicy.gae import gae
@@ -141,6 +144,8 @@ class TrainOnPolicyConfig:
     # Continue from output_dir/checkpoints/last (policy, log_std, critic, optimizers, iteration) up to
     # --iterations; the envs start new episodes.
     resume: bool = False
+    # lerobot-train's --wandb.* flags (enable, project, entity, notes, run_id, mode).
+    wandb: WandBConfig = field(default_factory=WandBConfig)
 
 
 def resume_checkpoint(cfg: TrainOnPolicyConfig) -> Path | None:
@@ -184,109 +189,6 @@ def validate(cfg: TrainOnPolicyConfig) -> None:
         raise ValueError(
             f"--num_minibatches={cfg.num_minibatches} > --num_envs={cfg.num_envs}: minibatches split envs"
         )
-
-
-# ------------------------------------------------------------------------------------------ envs
-
-
-def _chunk_gate_cls():
-    import gymnasium as gym
-
-    class ChunkGate(gym.Wrapper):
-        """Holds a sub-env for the rest of a chunk after its episode ended: a step with an all-NaN
-        action returns the cached observation (the next episode's first, after the vector env's
-        SAME_STEP autoreset) with reward 0 and no simulator work."""
-
-        def __init__(self, env):
-            super().__init__(env)
-            self._obs = None
-
-        def reset(self, **kwargs):
-            obs, info = self.env.reset(**kwargs)
-            self._obs = obs
-            return obs, info
-
-        def step(self, action):
-            if np.isnan(np.asarray(action, dtype=np.float64)).all():
-                return self._obs, 0.0, False, False, {}
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            self._obs = obs
-            return obs, reward, terminated, truncated, info
-
-    return ChunkGate
-
-
-def make_vector_env(
-    env_cfg: Any, num_envs: int, use_async: bool = False, max_episode_steps: int | None = None
-):
-    """The env of ``make_env(env_cfg)`` (first suite, first task) rebuilt with SAME_STEP autoreset,
-    each sub-env in :class:`ChunkGate` (and ``TimeLimit`` when ``max_episode_steps``)."""
-    import gymnasium as gym
-    from lerobot.envs.factory import make_env
-
-    envs = make_env(env_cfg, n_envs=num_envs, use_async_envs=False)
-    suite = next(iter(envs.values()))
-    vec = next(iter(suite.values()))
-    if len(envs) > 1 or len(suite) > 1:
-        logger.warning("The env config makes several suites/tasks; training on the first one only.")
-    fns = getattr(vec, "env_fns", None) or getattr(vec, "_env_fns", None)
-    if fns is None:
-        raise ValueError(f"Cannot read the env factories of {type(vec).__name__} to rebuild it for PPO")
-    for other in suite.values():
-        other.close()
-    gate = _chunk_gate_cls()
-
-    def wrap(fn):
-        def build():
-            env = fn()
-            if max_episode_steps is not None:
-                env = gym.wrappers.TimeLimit(env, max_episode_steps)
-            return gate(env)
-
-        return build
-
-    cls = gym.vector.AsyncVectorEnv if use_async and num_envs > 1 else gym.vector.SyncVectorEnv
-    return cls([wrap(fn) for fn in fns], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def _task_strings(vec, n: int) -> list[str]:
-    for attr in ("task_description", "task"):
-        try:
-            return [str(t) for t in vec.call(attr)]
-        except (AttributeError, NotImplementedError):
-            continue
-    return [""] * n
-
-
-class Pipeline:
-    """Env observation → the policy's preprocessed batch; normalised chunk → env actions (as lerobot-eval)."""
-
-    def __init__(self, pre, post, env_pre, env_post, tasks: list[str]):
-        self.pre, self.post, self.env_pre, self.env_post, self.tasks = pre, post, env_pre, env_post, tasks
-
-    def batch(self, obs: dict[str, Any], rows: list[int] | None = None) -> dict[str, Any]:
-        from lerobot.envs.utils import preprocess_observation
-
-        observation = preprocess_observation(obs)
-        tasks = self.tasks if rows is None else [self.tasks[i] for i in rows]
-        observation["task"] = list(tasks)
-        return self.pre(self.env_pre(observation))
-
-    def actions(self, chunk: Tensor) -> np.ndarray:
-        n, c, a = chunk.shape
-        action = self.post(chunk.reshape(n * c, a))
-        action = self.env_post({ACTION: action})[ACTION]
-        return action.reshape(n, c, -1).detach().cpu().numpy()
-
-
-def _stack_obs(items: list[dict[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key in items[0]:
-        if isinstance(items[0][key], dict):
-            out[key] = _stack_obs([x[key] for x in items])
-        else:
-            out[key] = np.stack([np.asarray(x[key]) for x in items])
-    return out
 
 
 # ----------------------------------------------------------------------------------------- batches
@@ -520,7 +422,7 @@ def _train(
             f"env/policy action-dim mismatch: the env {cfg.env.type!r} takes {env_dim}-D actions but the "
             f"policy outputs {adapter.action_dim}-D actions (its output_features['action'])."
         )
-    pipe = Pipeline(pre, post, env_pre, env_post, _task_strings(vec, n))
+    pipe = Pipeline(pre, post, env_pre, env_post, task_strings(vec, n))
     rank_seed = cfg.seed + start + ranks.rank * RANK_SEED_STRIDE
     gen = torch.Generator(device=device).manual_seed(rank_seed)
     obs, _ = vec.reset(seed=rank_seed)
@@ -583,6 +485,7 @@ def _train(
     ep_return = np.zeros(n)
     ep_success = np.zeros(n, dtype=bool)
     history_stats: list[dict[str, float]] = []
+    wandb_run = start_wandb(cfg) if ranks.is_main else None
     batch_next = first_batch
 
     if start >= cfg.iterations:
@@ -647,7 +550,7 @@ def _train(
                 hist[i].append(f[i])
             if final_obs:  # bootstrap values of truncated episodes from their real final observation
                 rows = sorted(final_obs)
-                fb = pipe.batch(_stack_obs([final_obs[i] for i in rows]), rows)
+                fb = pipe.batch(stack_obs([final_obs[i] for i in rows]), rows)
                 ff = features_of(fb)
                 for r, i in enumerate(rows):
                     boot[t, i] = _window_value(critic, list(hist[i]), ff[r]).cpu()
@@ -746,6 +649,8 @@ def _train(
                 stats["first_ratio_mean"], f"{stats['entropy']:.3f}" if "entropy" in stats else "-",
                 stats["env_steps_per_s"],
             )  # fmt: skip
+        if wandb_run is not None:
+            wandb_run.log({f"train/{key}": value for key, value in stats.items()}, step=env_steps)
         if out is not None:
             with (out / "logs.jsonl").open("a") as fh:
                 fh.write(json.dumps(stats) + "\n")
@@ -754,8 +659,26 @@ def _train(
             _save(*args)
             if cfg.save_freq and it % cfg.save_freq == 0:
                 _save(cfg, out, f"{it:06d}", *args[3:])
+    if wandb_run is not None:
+        wandb_run.finish()
     ranks.barrier()  # the main process's last checkpoint is written before any rank returns
     return history_stats, critic
+
+
+def start_wandb(cfg: TrainOnPolicyConfig) -> Any:
+    """A wandb run for ``--wandb.enable=true`` (None otherwise), configured like lerobot-train's: the
+    whole config, resumable by ``--wandb.run_id``; stats are logged per iteration at the env-step count."""
+    if not cfg.wandb.enable:
+        return None
+    import draccus
+    import wandb
+
+    w = cfg.wandb
+    return wandb.init(
+        project=w.project, entity=w.entity, notes=w.notes, id=w.run_id, mode=w.mode, resume="allow",
+        dir=str(cfg.output_dir) if cfg.output_dir is not None else None, job_type="train-onpolicy",
+        config=draccus.encode(cfg),
+    )  # fmt: skip
 
 
 def _reduce_stats(stats, ranks: Ranks, device, finished_returns, finished_success) -> None:

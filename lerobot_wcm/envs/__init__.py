@@ -1,0 +1,1 @@
+"""LeRobot env configs the plugin registers (``--env.type=...``)."""
