@@ -26,6 +26,7 @@ from lerobot_wcm.constants import (
     RETURNS_META_FILE,
     REWARD_KEY,
     SUCCESS_CANDIDATES,
+    SUCCESS_KEY,
 )
 from lerobot_wcm.data.dataset_io import DatasetSource, check_output_dir, write_modified_copy
 from lerobot_wcm.data.hub import HubFlags, publish
@@ -122,6 +123,36 @@ def labels_from_column(
             )
         labels[int(ep)] = bool(values.any())
     return labels
+
+
+def success_episodes(root: str | Path, repo_id: str | None = None, column: str = SUCCESS_KEY) -> list[int]:
+    """The episodes whose success column is true at any frame, sorted: the filtered-BC subset.
+
+    Train on them with `lerobot-train --dataset.episodes="[0,3,7]"` (the list as JSON). Only the
+    two columns are read from the parquet files, so no image or video is decoded.
+    """
+    import pyarrow.parquet as pq
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    root = Path(root)
+    meta = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root)
+    if column not in meta.features:
+        raise ValueError(
+            f"Dataset at {root} has no success column {column!r} (features: {sorted(meta.features)}), so "
+            "its successes cannot be selected. Datasets from `lerobot-wcm make-dataset` / `collect-rollouts` "
+            f"have {SUCCESS_KEY!r}; for another dataset, pass its per-frame success column as column=NAME."
+        )
+    # LeRobot's own layout (lerobot.datasets.io_utils.load_nested_dataset): data/chunk-*/file-*.parquet.
+    paths = sorted((root / "data").glob("*/*.parquet"))
+    tables = [pq.read_table(path, columns=["episode_index", column]) for path in paths]
+    if not tables:
+        raise ValueError(f"Dataset at {root} has no data files under {root / 'data'}.")
+    episode_index = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
+    # A [1]-shaped feature is a list column: one row of flags per frame.
+    flags = np.concatenate([np.stack(t.column(column).to_numpy(zero_copy_only=False)).reshape(len(t), -1)
+                            for t in tables])  # fmt: skip
+    labels = labels_from_column(column, episode_index, flags)
+    return sorted(e for e, success in labels.items() if success)
 
 
 def resolve_success_labels(cfg: LabelReturnsConfig, features: dict, hf_dataset, episodes: list[int]) -> tuple[dict[int, bool], str]:

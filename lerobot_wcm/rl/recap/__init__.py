@@ -6,4 +6,7 @@ task text (left out with probability `indicator_dropout`, so the unconditional p
 too), and at inference the policy is conditioned on positive, optionally with classifier-free
 guidance (`cfg_beta`). The configuration, modeling and processor modules follow LeRobot's naming
 convention, so `make_policy` and `make_pre_post_processors` find them.
+
+`--policy.type=recap_act` is the CPU-sized variant: ACT with the indicator as a learned embedding
+token in its encoder input (modeling_recap_act), trained and guided the same way.
 """
