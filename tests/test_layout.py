@@ -83,3 +83,14 @@ def test_configuration_modules_import_no_cli_or_rl_code():
         if mod.rpartition(".")[2].startswith("configuration_"):
             assert "lerobot_wcm.compat" not in graph[mod], mod
             assert not {m for m in graph[mod] if m.endswith(("label_advantages", "advantages", "cli", "recipe"))}, mod
+
+
+def test_every_package_is_listed_for_installation():
+    """pyproject.toml lists its packages explicitly: a package left out is missing from a wheel
+    (an editable install from the source tree would still find it, so nothing else would fail)."""
+    import tomllib
+
+    listed = set(tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    on_disk = {module_name(p) for p in PACKAGE.rglob("__init__.py")}
+    on_disk |= {p.parent.name for p in (PACKAGE.parent / "lerobot_policy_wcm").glob("__init__.py")}
+    assert on_disk - listed == set(), "add these to [tool.setuptools] packages in pyproject.toml"

@@ -314,6 +314,134 @@ def save_tiny_smolvla_vla(
     return path
 
 
+# A tiny OpenVLA-OFT: towers 32/48 wide with 8 px patches on 32 px images, a 2-layer 64-wide Llama
+# over the tiny BPE tokenizer's 400 tokens (the last 256 are the action bins).
+TINY_OFT_TIMM = [
+    {"embed_dim": 32, "depth": 3, "num_heads": 2, "patch_size": 8},
+    {"embed_dim": 48, "depth": 3, "num_heads": 2, "patch_size": 8},
+]
+TINY_OFT_TEXT = {
+    "model_type": "llama",
+    "hidden_size": 64,
+    "intermediate_size": 128,
+    "num_hidden_layers": 2,
+    "num_attention_heads": 4,
+    "num_key_value_heads": 4,
+    "vocab_size": 400,
+    "rms_norm_eps": 1e-6,
+    "max_position_embeddings": 512,
+    "pad_token_id": 0,
+}
+
+
+def tiny_oft_flags(**extra) -> dict:
+    """OpenVLAOFTConfig kwargs a tiny OFT needs that its config.json (official layout) does not hold."""
+    return {
+        "timm_overrides": [dict(t) for t in TINY_OFT_TIMM],
+        "empty_token_id": None,
+        "stop_token_id": 1,
+        "image_size": 32,
+        "device": "cpu",
+        **extra,
+    }
+
+
+def tiny_oft_config(
+    cameras=("observation.images.top",), state_dim: int | None = 2, action_dim: int = 2, **extra
+):
+    """An OpenVLAOFTConfig of the tiny architecture for the given features (random weights)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_wcm.policies.openvla_oft.configuration_openvla_oft import OpenVLAOFTConfig
+
+    inputs = {c: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in cameras}
+    if state_dim is not None:
+        inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
+    t = TINY_OFT_TEXT
+    kwargs = {
+        "llm_hidden_size": t["hidden_size"],
+        "llm_intermediate_size": t["intermediate_size"],
+        "llm_num_layers": t["num_hidden_layers"],
+        "llm_num_heads": t["num_attention_heads"],
+        "llm_num_kv_heads": t["num_key_value_heads"],
+        "llm_vocab_size": t["vocab_size"],
+        "llm_max_position_embeddings": t["max_position_embeddings"],
+        "pad_token_id": 0,
+        "action_vocab_end": t["vocab_size"],
+        "chunk_size": 4,
+        "n_action_steps": 4,
+        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+        **tiny_oft_flags(),
+        **extra,
+    }
+    return OpenVLAOFTConfig(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
+        **kwargs,
+    )
+
+
+def save_tiny_oft_checkpoint(path: Path, tokenizer: Path, seed: int = 0, shards: int = 2) -> Path:
+    """A random tiny OpenVLA-OFT written in the official Hub layout: config.json, sharded VLA safetensors
+    with their index (LayerScale as `scale_factor`), `module.`-prefixed .pt heads, dataset_statistics.json
+    and the tokenizer. One camera, 2-d proprio and action, chunk 4 (the toy dataset's features)."""
+    import json
+    import shutil
+
+    import torch
+    from safetensors.torch import save_file
+
+    from lerobot_wcm.policies.openvla_oft.backbone import OpenVLAOFTModel
+
+    torch.manual_seed(seed)
+    model = OpenVLAOFTModel(tiny_oft_config())
+    path.mkdir(parents=True, exist_ok=True)
+    vla, heads = {}, {"action_head": {}, "proprio_projector": {}}
+    for key, value in model.state_dict().items():
+        head = key.split(".")[0]
+        if head in heads:
+            heads[head]["module." + key[len(head) + 1 :]] = value.clone()
+        else:
+            vla[key.replace(".ls1.gamma", ".ls1.scale_factor").replace(".ls2.gamma", ".ls2.scale_factor")] = (
+                value.clone()
+            )
+    keys = sorted(vla)
+    names = [f"model-{i + 1:05d}-of-{shards:05d}.safetensors" for i in range(shards)]
+    weight_map = {}
+    for i, name in enumerate(names):
+        part = {k: vla[k].contiguous() for k in keys[i::shards]}
+        save_file(part, path / name, metadata={"format": "pt"})
+        weight_map.update(dict.fromkeys(part, name))
+    (path / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+    for head, state in heads.items():
+        torch.save(state, path / f"{head}--150000_checkpoint.pt")
+    config = {
+        "architectures": ["OpenVLAForActionPrediction"],
+        "model_type": "openvla",
+        "use_fused_vision_backbone": True,
+        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+        "image_sizes": [32, 32],
+        "text_config": TINY_OFT_TEXT,
+        "pad_token_id": 0,
+        "pad_to_multiple_of": 0,
+        "n_action_bins": 256,
+    }
+    (path / "config.json").write_text(json.dumps(config))
+    stats = {
+        "toy_no_noops": {
+            "action": {"q01": [-0.5, -2.0], "q99": [0.5, 2.0], "mask": [True, False]},
+            "proprio": {"q01": [-1.0, -1.0], "q99": [1.0, 1.0]},
+        },
+        "other_task": {
+            "action": {"q01": [0.0, 0.0], "q99": [1.0, 1.0]},
+            "proprio": {"q01": [0.0, 0.0], "q99": [1.0, 1.0]},
+        },
+    }
+    (path / "dataset_statistics.json").write_text(json.dumps(stats))
+    for f in Path(tokenizer).iterdir():
+        shutil.copy2(f, path / f.name)
+    return path
+
 if __name__ == "__main__":
     # `python tests/tiny_models.py lerobot-train ARGS`: LeRobot's own lerobot-train entry point in a
     # fresh process, with the tiny-π patches applied first (they cannot cross a process boundary).
@@ -326,3 +454,4 @@ if __name__ == "__main__":
 
     sys.argv = sys.argv[1:]
     main()
+

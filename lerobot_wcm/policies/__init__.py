@@ -1,0 +1,1 @@
+"""Native LeRobot ports of third-party VLA checkpoints."""
