@@ -114,6 +114,7 @@ def evaluate(policy: Path, task: str, seed: int, args: argparse.Namespace, out: 
     if not info_file.is_file():
         run([bin_path("lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu", *env_flags(task, args.episode_length),
              f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(10, args.eval_episodes)}",
+             "--eval.use_async_envs=false",  # 10 worker processes would crowd 2 cores
              f"--seed={EVAL_SEED + 1000 * seed}", f"--output_dir={out}"], log)
     info = json.loads(info_file.read_text())
     return [bool(s) for s in info["per_task"][0]["metrics"]["successes"]]
@@ -139,6 +140,20 @@ def summarize(per_seed: dict[int, list[bool]]) -> dict:
         "wilson95": [lo, hi], "episodes": n, "seeds": len(rates),
         "per_seed": {str(s): float(np.mean(v)) for s, v in per_seed.items()},
     }  # fmt: skip
+
+
+def auc_summary(curves: dict[str, dict]) -> dict:
+    """Mean training success over all iterations (the area under the curve, per env step) per seed:
+    mean, sample std and a 95% t-interval over seeds. It separates arms whose final success saturates."""
+    from scipy import stats
+
+    per_seed = {seed: float(np.nanmean(c["success_rate"])) for seed, c in curves.items()}
+    v = np.array(list(per_seed.values()))
+    out = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else None, "per_seed": per_seed}
+    if len(v) > 1:
+        half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+        out["t95"] = [out["mean"] - half, out["mean"] + half]
+    return out
 
 
 def curve(log_jsonl: Path) -> dict[str, list[float]]:
@@ -244,6 +259,7 @@ def main() -> None:
                 finals[arm][seed] = evaluate(policy, task, seed, args, run_dir / f"eval_{arm}", run_dir / f"eval_{arm}.log")
                 print(f"{task} seed {seed} {arm:<12} success {np.mean(finals[arm][seed]):.3f}", flush=True)
         results["tasks"][task] = {"demos_kept": demos_kept, "final": {k: summarize(v) for k, v in finals.items()},
+                                  "train_auc": {arm: auc_summary(c) for arm, c in curves.items()},
                                   "curves": curves}  # fmt: skip
         if args.json:  # written after each task: a partial table survives an interrupted run
             write_json_atomic(args.json, results)
@@ -255,6 +271,12 @@ def main() -> None:
             std = f"{s['success_std']:.3f}" if s["success_std"] is not None else "n/a"
             lo, hi = s["wilson95"]
             print(f"  {task:<18} {name:<12} {s['success_mean']:.3f} ± {std} [{lo:.3f}, {hi:.3f}]  per seed {s['per_seed']}")
+    print("Training success, mean over iterations (stochastic policy): mean ± sample std over seeds [95% t]")
+    for task, res in results["tasks"].items():
+        for arm, a in res["train_auc"].items():
+            std = f"{a['std']:.3f}" if a["std"] is not None else "n/a"
+            ci = "[{:.3f}, {:.3f}]".format(*a["t95"]) if "t95" in a else ""
+            print(f"  {task:<18} {arm:<12} {a['mean']:.3f} ± {std} {ci}  per seed {a['per_seed']}")
     if args.plot:
         plot(results, args.plot)
         print(f"Plot written to {args.plot}")

@@ -16,8 +16,8 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("metaworld")
 
-import lerobot_policy_wcm  # noqa: E402,F401  (registers the plugin, as LeRobot's discovery does)
-from lerobot_wcm.envs.metaworld import (  # noqa: E402
+import lerobot_policy_wcm  # noqa: F401  (registers the plugin, as LeRobot's discovery does)
+from lerobot_wcm.envs.metaworld import (
     ENV_STATE_DIM,
     MetaWorldWCMEnv,
     MetaWorldWCMGymEnv,
@@ -42,7 +42,7 @@ def test_make_env_builds_a_seeded_vector_env_of_current_frame_observations():
         # The same observation as a single env with that seed, split from the raw 39-D one.
         single = MetaWorldWCMGymEnv("reach-v3", episode_length=7)
         one, _ = single.reset(seed=4)
-        agent, env_state = split_obs(single.raw_obs)
+        _, env_state = split_obs(single.raw_obs)
         np.testing.assert_array_equal(one["environment_state"], env_state)
         np.testing.assert_array_equal(obs["environment_state"][1], env_state)
         np.testing.assert_array_equal(env_state[-3:], single.raw_obs[36:39].astype(np.float32))  # the goal

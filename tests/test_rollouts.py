@@ -162,6 +162,24 @@ def test_vector_env_rollouts_equal_sequential_ones(collected, policy, tmp_path):
         rollouts.collect_rollouts(_cfg(policy, None, num_envs=0))
 
 
+@pytest.mark.slow
+def test_lerobot_eval_runs_a_policy_trained_on_generated_data(policy, tmp_path):
+    """LeRobot's own evaluator on the generator's sim settings (`--env.obs_type=pixels_agent_pos`)."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "eval"
+    subprocess.run([
+        f"{os.path.dirname(sys.executable)}/lerobot-eval", f"--policy.path={policy}", "--policy.device=cpu",
+        "--env.type=metaworld_wcm", f"--env.task={TASK}", "--env.obs_type=pixels_agent_pos",
+        f"--env.image_size={SIM['image_size']}", "--env.episode_length=3", "--eval.n_episodes=2",
+        "--eval.batch_size=2", f"--output_dir={out}",
+    ], check=True, env={**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"})  # fmt: skip
+    metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
+    assert metrics["successes"] == [False, False]  # 3 steps cannot press the button
+
+
 def test_cli_prints_success_rates_without_writing(policy, tmp_path, monkeypatch, capsys):
     from lerobot_wcm.cli import main
 

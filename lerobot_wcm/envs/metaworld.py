@@ -32,7 +32,7 @@ from __future__ import annotations
 import functools
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -57,7 +57,7 @@ def split_obs(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class MetaWorldWCMGymEnv(gym.Env):
     """One MetaWorld v3 task with action repeat and current-frame observations (module docstring)."""
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, task: str, action_repeat: int = 4, episode_length: int = 60, obs_type: str = "state",
                  image_size: int = 64, camera: str = "corner2"):  # fmt: skip
@@ -237,5 +237,5 @@ def dataset_features(cfg: MetaWorldWCMEnv) -> dict:
     cameras = {mw.image_key(cfg.camera): (cfg.image_size, cfg.image_size)} if cfg.obs_type != "state" else {}
     features = episode_features(cameras, state_dim=AGENT_POS_DIM, action_dim=ACTION_DIM)
     if cfg.obs_type != "pixels_agent_pos":
-        features["observation.environment_state"] = {"dtype": "float32", "shape": [ENV_STATE_DIM], "names": None}  # noqa: E501
+        features["observation.environment_state"] = {"dtype": "float32", "shape": [ENV_STATE_DIM], "names": None}
     return features
