@@ -1,13 +1,11 @@
 """`--env.type=metaworld_wcm`: LeRobot's env factory builds it, its observation is the current frame
 only, action repeat and episode length are what the config says, scripted demos are deterministic,
-and LeRobot's own `lerobot-eval` runs a policy trained on its features."""
+and `train-onpolicy` runs on it."""
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -86,31 +84,35 @@ def test_scripted_demos_succeed_terminate_and_are_deterministic():
     assert feats["observation.environment_state"]["shape"] == [17] and "observation.image" not in feats
 
 
-@pytest.mark.slow
-def test_lerobot_eval_runs_a_policy_trained_on_the_env_features(tmp_path):
-    """The recipe a user follows: demos -> LeRobotDataset -> lerobot-train -> lerobot-eval --env.type=metaworld_wcm."""
-    from lerobot_wcm.data.datagen.common import write_dataset
+def test_train_onpolicy_runs_on_the_state_env(tmp_path):
+    """A tiny state-only ACT on the demos' features, 1 PPO iteration on `--env.type=metaworld_wcm`: the
+    critic reads the 4 + 17 normalised state features and the checkpoint reloads (LeRobot's eval on
+    this env is in tests/test_rollouts.py, on the generator's pixels)."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.factory import get_policy_class, make_policy_config, make_pre_post_processors
 
-    cfg = MetaWorldWCMEnv(task="reach-v3", episode_length=10)
-    episodes = scripted_episodes(cfg, [0, 1], noise=0.0)
-    data = write_dataset(tmp_path / "demos", "local/demos", cfg.fps, dataset_features(cfg), episodes, 2, {})
-    bins = os.path.dirname(sys.executable)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    subprocess.run([
-        f"{bins}/lerobot-train", "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
-        "--policy.use_vae=false", "--policy.dim_model=16", "--policy.n_heads=2", "--policy.dim_feedforward=32",
-        "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.chunk_size=4",
-        "--policy.n_action_steps=2", "--dataset.repo_id=local/demos", f"--dataset.root={data}",
-        f"--output_dir={tmp_path / 'train'}", "--steps=2", "--batch_size=4", "--num_workers=0",
-        "--save_freq=2", "--wandb.enable=false",
-    ], check=True, env=env)  # fmt: skip
-    policy = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    subprocess.run([
-        f"{bins}/lerobot-eval", f"--policy.path={policy}", "--policy.device=cpu", "--env.type=metaworld_wcm",
-        "--env.task=reach-v3", "--env.episode_length=10", "--eval.n_episodes=2", "--eval.batch_size=2",
-        f"--output_dir={tmp_path / 'eval'}",
-    ], check=True, env=env)  # fmt: skip
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 2
-    assert len(info["per_task"][0]["metrics"]["successes"]) == 2
-    assert torch.tensor(info["overall"]["pc_success"]).isfinite()
+    from lerobot_wcm.rl.onpolicy import train as T
+
+    inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+              "observation.environment_state": PolicyFeature(FeatureType.ENV, (ENV_STATE_DIM,))}  # fmt: skip
+    cfg = make_policy_config(
+        "act", dim_model=16, n_heads=2, dim_feedforward=32, n_encoder_layers=1, n_decoder_layers=1,
+        chunk_size=4, n_action_steps=2, use_vae=False, device="cpu", input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+    )  # fmt: skip
+    stats = {k: {"mean": torch.zeros(f.shape), "std": torch.ones(f.shape)}
+             for k, f in {**inputs, **cfg.output_features}.items()}  # fmt: skip
+    policy_path = tmp_path / "act"
+    get_policy_class("act")(cfg).save_pretrained(policy_path)
+    for processor in make_pre_post_processors(cfg, dataset_stats=stats):
+        processor.save_pretrained(policy_path)
+    stats_out = T.main([
+        f"--policy.path={policy_path}", "--env.type=metaworld_wcm", "--env.task=reach-v3", "--env.episode_length=6",
+        "--critic.type=wcm", "--critic.dim=16", "--critic.n_heads=2", "--critic.n_layers=1", "--num_envs=2",
+        "--rollout_steps=4", "--iterations=1", "--update_epochs=1", f"--output_dir={tmp_path / 'out'}",
+    ])  # fmt: skip
+    assert stats_out is None
+    log = [json.loads(x) for x in (tmp_path / "out" / "logs.jsonl").read_text().splitlines()]
+    assert log[0]["env_steps"] == 2 * 4 * 2 and log[0]["episodes"] >= 2  # 6-step episodes end inside
+    critic_cfg = json.loads((tmp_path / "out" / "checkpoints/last/critic/config.json").read_text())
+    assert critic_cfg["feature_dim"] == 4 + ENV_STATE_DIM
