@@ -368,3 +368,29 @@ def test_token_adapter_gives_ppo_its_logprob_features_and_greedy_action(oft_toke
     assert torch.allclose(center_logprobs(torch.randn(3, 256), 1.0).exp().sum(-1), torch.ones(3), atol=1e-5)
     with pytest.raises(ValueError, match="action_head=tokens"):
         TokenAdapter(OpenVLAOFTPolicy(tiny_oft_config(tokenizer_name=str(oft_tokenizer))))
+
+
+def test_token_head_trains_with_train_onpolicy_on_metaworld(oft_tokenizer, tmp_path):
+    """The token head through PPO end to end: `train-onpolicy` on `--env.type=metaworld_wcm` (the
+    generator's 32 px camera and hand state), with no OFT-specific code in the trainer."""
+    from lerobot_wcm.rl.onpolicy import train as T
+
+    torch.manual_seed(0)
+    cfg = tiny_oft_config(cameras=("observation.images.corner2",), state_dim=4, action_dim=4,
+                          tokenizer_name=str(oft_tokenizer), action_head="tokens", n_action_steps=2)  # fmt: skip
+    policy_path = tmp_path / "oft"
+    OpenVLAOFTPolicy(cfg).save_pretrained(policy_path)
+    for processor in make_openvla_oft_pre_post_processors(cfg, dataset_stats=_stats(action_dim=4, state_dim=4)):
+        processor.save_pretrained(policy_path)
+    T.main([
+        f"--policy.path={policy_path}", "--env.type=metaworld_wcm", "--env.task=reach-v3",
+        "--env.obs_type=pixels_agent_pos", "--env.image_size=32", "--env.episode_length=4",
+        "--critic.type=wcm", "--critic.dim=16", "--critic.n_heads=2", "--critic.n_layers=1", "--num_envs=2",
+        "--rollout_steps=2", "--iterations=1", "--update_epochs=1", f"--output_dir={tmp_path / 'out'}",
+    ])  # fmt: skip
+    log = json.loads((tmp_path / "out" / "logs.jsonl").read_text().splitlines()[0])
+    assert log["first_ratio_max_abs_dev"] < 1e-4 and log["env_steps"] == 2 * 2 * 2
+    critic_cfg = json.loads((tmp_path / "out" / "checkpoints/last/critic/config.json").read_text())
+    assert critic_cfg["feature_dim"] == 64  # the hidden state before the first action token
+    reloaded = OpenVLAOFTPolicy.from_pretrained(tmp_path / "out" / "checkpoints/last/pretrained_model")
+    assert reloaded.config.action_head == "tokens"
