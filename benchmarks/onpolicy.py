@@ -45,7 +45,11 @@ ARMS = {
     "mlp": ["--critic.type=mlp"],
     "wcm_lambda0": ["--critic.type=wcm", "--critic.lambda_pred=0.0"],
     "wcm": ["--critic.type=wcm"],
+    # Not one of the arms: WCM's network reading one decision (K=1, λ=0). It separates what
+    # the history adds from what WCM's trunk (normalised, a transformer) adds over RLinf's plain MLP.
+    "wcm_k1": ["--critic.type=wcm", "--critic.history=1", "--critic.lambda_pred=0.0"],
 }
+DEFAULT_ARMS = ["mlp", "wcm_lambda0", "wcm"]
 # A state-only ACT small enough for PPO on one core: chunks of 10 actions (half a second at 20 fps),
 # of which the env executes 5 per decision; no VAE (few demonstrations, one mode).
 SFT_FLAGS = [
@@ -159,7 +163,8 @@ def auc_summary(curves: dict[str, dict]) -> dict:
 def curve(log_jsonl: Path) -> dict[str, list[float]]:
     rows = [json.loads(line) for line in log_jsonl.read_text().splitlines()]
     return {"env_steps": [r["env_steps"] for r in rows], "success_rate": [r["success_rate"] for r in rows],
-            "explained_variance": [r["explained_variance"] for r in rows]}  # fmt: skip
+            "explained_variance": [r["explained_variance"] for r in rows],
+            "value_loss": [r["value_loss"] for r in rows]}  # fmt: skip
 
 
 def plot(results: dict, path: Path) -> None:
@@ -169,12 +174,12 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(results["tasks"])
-    fig, axes = plt.subplots(2, len(tasks), figsize=(5.5 * len(tasks), 7.5), squeeze=False)
-    colours = {"sft": "0.5", "mlp": "tab:blue", "wcm_lambda0": "tab:orange", "wcm": "tab:green"}
+    fig, axes = plt.subplots(3, len(tasks), figsize=(5.5 * len(tasks), 11), squeeze=False)
+    colours = {"sft": "0.5", "mlp": "tab:blue", "wcm_lambda0": "tab:orange", "wcm": "tab:green", "wcm_k1": "tab:purple"}
     for col, task in enumerate(tasks):
         res = results["tasks"][task]
         ax = axes[0, col]
-        for arm in ARMS:
+        for arm in res["curves"]:
             curves = [c for c in res["curves"].get(arm, {}).values()]
             if not curves:
                 continue
@@ -185,8 +190,14 @@ def plot(results: dict, path: Path) -> None:
             ax.fill_between(x, ys.min(0), ys.max(0), color=colours[arm], alpha=0.15)
         ax.set(title=f"{task}: PPO training episodes", xlabel="env steps", ylabel="success rate (smoothed)", ylim=(0, 1))
         ax.legend(loc="lower right")
+        ax = axes[2, col]
+        for arm, by_seed in res["curves"].items():
+            for i, c in enumerate(by_seed.values()):
+                ax.plot(c["env_steps"], c["value_loss"], color=colours[arm], alpha=0.6, lw=0.8, label=arm if i == 0 else None)
+        ax.set(title=f"{task}: critic value loss (each seed)", xlabel="env steps", ylabel="value loss", yscale="log")
+        ax.legend(loc="upper left")
         ax = axes[1, col]
-        names = ["sft", *ARMS]
+        names = ["sft", *res["curves"]]
         for i, name in enumerate(names):
             s = res["final"].get(name)
             if s is None:
@@ -217,7 +228,7 @@ def main() -> None:
     parser.add_argument("--plot", type=Path)
     parser.add_argument("--out_dir", type=Path, default=Path("outputs/onpolicy"))
     parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "button-press-v3"])
-    parser.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    parser.add_argument("--arms", nargs="+", default=DEFAULT_ARMS, choices=list(ARMS))
     parser.add_argument("--seeds", type=int, nargs="+")
     parser.add_argument("--demos", type=int)
     parser.add_argument("--demo_noise", type=float)
