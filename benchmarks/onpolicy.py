@@ -147,7 +147,7 @@ def summarize(per_seed: dict[int, list[bool]]) -> dict:
 
 
 def auc_summary(curves: dict[str, dict]) -> dict:
-    """Mean training success over all iterations (the area under the curve, per env step) per seed:
+    """Mean training success over all iterations (the area under the curve, per iteration) per seed:
     mean, sample std and a 95% t-interval over seeds. It separates arms whose final success saturates."""
     from scipy import stats
 

@@ -70,6 +70,15 @@ class Prefix(NamedTuple):
     cache: Any  # the KV cache its denoise_step reads (with use_cache), else None
 
 
+def vlm_hidden_size(policy: Any) -> int:
+    """The width of a π0 / π0.5 / SmolVLA prefix output: its VLM's hidden size."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+    smolvla = isinstance(policy.config, SmolVLAConfig)
+    vlm = policy.model.vlm_with_expert if smolvla else policy.model.paligemma_with_expert.paligemma
+    return int(vlm.config.text_config.hidden_size)
+
+
 def prefix_pass(policy: Any, batch: dict[str, Tensor], use_cache: bool = False) -> Prefix:
     """The policy's own prefix pass (as its sample_actions runs it, which LeRobot 0.6.1 keeps inline
     under no_grad), on a batch its preprocessor made (:class:`Prefix`). The one place that knows each
@@ -161,8 +170,7 @@ class VLAPrefix(nn.Module):
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
         self.smolvla = isinstance(policy.config, SmolVLAConfig)
-        vlm = policy.model.vlm_with_expert if self.smolvla else policy.model.paligemma_with_expert.paligemma
-        self.feature_dim = int(vlm.config.text_config.hidden_size)
+        self.feature_dim = vlm_hidden_size(policy)
         # π0.5 writes the discretised state into its prompt and SmolVLA's prefix embeds it (its
         # embed_prefix needs it); π0's prefix has no state.
         self.reads_state = self.smolvla or isinstance(policy.config, PI05Config)

@@ -51,7 +51,7 @@ _DEMO_NOISE_STREAM = 4  # numpy seed-list tag of scripted_episodes' action noise
 def split_obs(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(agent_pos [4], environment_state [17]) of MetaWorld's raw 39-D observation, current frame only."""
     raw = np.asarray(raw, dtype=np.float32)
-    return raw[:AGENT_POS_DIM], np.concatenate([raw[AGENT_POS_DIM:18], raw[36:39]])
+    return mw.proprio(raw), np.concatenate([raw[AGENT_POS_DIM:18], raw[36:39]])
 
 
 class MetaWorldWCMGymEnv(gym.Env):
@@ -212,7 +212,8 @@ def scripted_episodes(cfg: MetaWorldWCMEnv, seeds: list[int], noise: float = 0.0
                     action = policy.get_action(env.raw_obs) + noise * rng.normal(size=ACTION_DIM)
                 action = np.clip(action, -1.0, 1.0).astype(np.float32)
                 rows["agent_pos"].append(obs["agent_pos"])
-                rows["environment_state"].append(split_obs(env.raw_obs)[1])
+                if "environment_state" in obs:
+                    rows["environment_state"].append(obs["environment_state"])
                 if "pixels" in obs:
                     images.append(obs["pixels"][cfg.camera])
                 obs, _, terminated, truncated, info = env.step(action)
@@ -224,8 +225,8 @@ def scripted_episodes(cfg: MetaWorldWCMEnv, seeds: list[int], noise: float = 0.0
                 images={mw.image_key(cfg.camera): np.stack(images)} if images else {},
                 state=np.stack(rows["agent_pos"]), action=np.stack(rows["action"]),
                 success=np.array(rows["success"]),
-                extra={} if cfg.obs_type == "pixels_agent_pos" else
-                {"observation.environment_state": np.stack(rows["environment_state"])},
+                extra={"observation.environment_state": np.stack(rows["environment_state"])}
+                if rows["environment_state"] else {},
             ))  # fmt: skip
     finally:
         env.close()

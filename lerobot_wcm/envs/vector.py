@@ -85,6 +85,17 @@ def make_vector_env(
     return cls([wrap(fn) for fn in fns], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
+def step_successes(info: dict[str, Any], ended: np.ndarray) -> np.ndarray:
+    """[N] bool: each env's ``is_success`` after a vector step. Under SAME_STEP autoreset an env
+    whose episode ended reports its next episode's reset info, so its own flag is in ``final_info``."""
+    n = len(ended)
+    success = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+    if "final_info" in info and ended.any():
+        final = np.asarray(info["final_info"].get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
+        success = np.where(ended, final, success)
+    return success
+
+
 def task_strings(vec, n: int) -> list[str]:
     for attr in ("task_description", "task"):
         try:

@@ -56,8 +56,6 @@ from lerobot_wcm.data.datagen.common import Episode, write_dataset
 from lerobot_wcm.data.dataset_io import DatasetSource, atomic_output_dir, check_output_dir, command_line
 from lerobot_wcm.data.hub import HubFlags, publish
 
-STATE_KEY = "observation.state"
-
 
 def _generator_default(name: str) -> Any:
     """The MetaWorld generator's default for a flag: rollouts look like its data unless told otherwise."""
@@ -115,7 +113,12 @@ def _validate(cfg: CollectRolloutsConfig) -> None:
 
 def check_policy_fits_env(policy_config: Any, camera: str, image_size: int) -> None:
     """Raise if the policy reads inputs the env does not give, or gives other shapes than it expects."""
-    provided = {mw.image_key(camera): (3, image_size, image_size), STATE_KEY: (4,)}
+    from lerobot.envs.utils import env_to_policy_features
+
+    from lerobot_wcm.envs.metaworld import MetaWorldWCMEnv
+
+    env = MetaWorldWCMEnv(obs_type="pixels_agent_pos", image_size=image_size, camera=camera)
+    provided = {key: tuple(f.shape) for key, f in env_to_policy_features(env).items() if key != "action"}
     needed = {key: tuple(ft.shape) for key, ft in policy_config.input_features.items()}
     missing = sorted(set(needed) - set(provided))
     if missing:
@@ -217,6 +220,8 @@ def _rollouts(
 def _run_batch(vec: Any, obs: dict, actor: Callable, max_steps: int, camera: str) -> list[mw._Rollout]:
     """Step every env until its episode ends (a success, or ``max_steps``); an ended env is held
     (ChunkGate) while the others go on. Frame t records o_t, a_t and the env's success after a_t."""
+    from lerobot_wcm.envs.vector import step_successes
+
     n = vec.num_envs
     out = [mw._Rollout([], [], [], []) for _ in range(n)]
     running = np.ones(n, dtype=bool)
@@ -229,9 +234,7 @@ def _run_batch(vec: Any, obs: dict, actor: Callable, max_steps: int, camera: str
         action[~running] = np.nan
         obs, _, terminated, truncated, info = vec.step(action)
         ended = (np.asarray(terminated) | np.asarray(truncated)) & running
-        success = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
-        if ended.any() and "final_info" in info:  # SAME_STEP autoreset: the ended episode's own info
-            success = np.where(ended, np.asarray(info["final_info"]["is_success"], dtype=bool), success)
+        success = step_successes(info, ended)
         for i in np.flatnonzero(running):
             out[i].successes.append(bool(success[i]))
         running &= ~ended

@@ -51,7 +51,7 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Normal
 
-from lerobot_wcm.critic.vla_prefix import mean_pool, prefix_pass
+from lerobot_wcm.critic.vla_prefix import Prefix, mean_pool, prefix_pass, vlm_hidden_size
 from lerobot_wcm.rl.onpolicy import flow_sde, ppo
 
 ACTION = "action"  # lerobot.utils.constants.ACTION
@@ -213,45 +213,41 @@ class FlowSDEAdapter(PolicyAdapter):
         # π0's denoise_step embeds the state; π0.5's prompt and SmolVLA's prefix hold it.
         self.reads_state = isinstance(config, PI0Config)
         self.model_action_dim = int(config.max_action_dim)
-        vlm = policy.model.vlm_with_expert if smolvla else policy.model.paligemma_with_expert.paligemma
-        self.feature_dim = int(vlm.config.text_config.hidden_size)
+        self.feature_dim = vlm_hidden_size(policy)
 
     def _noise_shape(self, bsize: int) -> tuple[int, int, int]:
         return (bsize, self.chunk_size, self.model_action_dim)
 
-    def _prefix(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor, Tensor, Any, Tensor | None]:
-        """The policy's prefix pass with its KV cache (`vla_prefix.prefix_pass`): the VLM output
-        [B, S, D], the valid-token mask [B, S] (pooled), the padding mask [B, S] (denoise_step's),
-        the cache and π0's padded state (None for π0.5 and SmolVLA)."""
-        prefix = prefix_pass(self.policy, batch, use_cache=True)
+    def _prefix(self, batch: dict[str, Any]) -> tuple[Prefix, Tensor | None]:
+        """The policy's prefix pass with its KV cache (`vla_prefix.prefix_pass`) and π0's padded
+        state (None for π0.5 and SmolVLA, whose prefix holds it)."""
         state = self.policy.prepare_state(batch) if self.reads_state else None
-        return prefix.out, prefix.valid, prefix.pad, prefix.cache, state
+        return prefix_pass(self.policy, batch, use_cache=True), state
 
-    def _velocity(self, pad_masks: Tensor, past_key_values: Any, state: Tensor | None) -> flow_sde.Denoise:
+    def _velocity(self, prefix: Prefix, state: Tensor | None) -> flow_sde.Denoise:
         """The closure ``sample_actions`` hands to ``euler_integrate``, over the policy's denoise_step."""
         model = self.policy.model
         extra = {} if state is None else {"state": state}
         return lambda x_t, t: model.denoise_step(
-            prefix_pad_masks=pad_masks, past_key_values=past_key_values, x_t=x_t, timestep=t, **extra
+            prefix_pad_masks=prefix.pad, past_key_values=prefix.cache, x_t=x_t, timestep=t, **extra
         )
 
     def denoiser(self, batch: dict[str, Any]) -> flow_sde.Denoise:
         """The policy's velocity function for this batch (prefix computed once), ``(x_t, t [B]) -> v``."""
-        _, _, pad_masks, past_key_values, state = self._prefix(batch)
-        return self._velocity(pad_masks, past_key_values, state)
+        return self._velocity(*self._prefix(batch))
 
     @torch.no_grad()
     def rollout(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> RolloutSample:
         """One Flow-SDE sample per row: the noise, the stochastic index and the step's ε, all drawn from
         ``generator`` (on the policy's device; None: torch's global RNG)."""
         with _eval_mode(self.policy):
-            out, valid, pad_masks, past_key_values, state = self._prefix(batch)
-            bsize, device = pad_masks.shape[0], pad_masks.device
+            prefix, state = self._prefix(batch)
+            bsize, device = prefix.pad.shape[0], prefix.pad.device
             noise = torch.randn(
                 self._noise_shape(bsize), generator=generator, device=device, dtype=torch.float32
             )
             index = flow_sde.draw_stochastic_index(bsize, self.num_steps, generator, device)
-            velocity = self._velocity(pad_masks, past_key_values, state)
+            velocity = self._velocity(prefix, state)
             actions, chain, logprob = flow_sde.sample_chain(
                 velocity, noise, self.num_steps, index, self.noise_level, generator
             )
@@ -260,7 +256,7 @@ class FlowSDEAdapter(PolicyAdapter):
             logprob=logprob,
             chain=chain,
             stochastic_index=index,
-            features=mean_pool(out.detach().float(), valid),
+            features=mean_pool(prefix.out.detach().float(), prefix.valid),
         )
 
     def logprob(self, batch: dict[str, Any], sample: RolloutSample) -> Tensor:
@@ -285,17 +281,15 @@ class FlowSDEAdapter(PolicyAdapter):
         from lerobot.policies.common.flow_matching import euler_integrate
 
         with _eval_mode(self.policy):
-            _, _, pad_masks, past_key_values, state = self._prefix(batch)
-            bsize, device = pad_masks.shape[0], pad_masks.device
+            prefix, state = self._prefix(batch)
+            bsize, device = prefix.pad.shape[0], prefix.pad.device
             if noise is None and generator is not None:
                 noise = torch.randn(
                     self._noise_shape(bsize), generator=generator, device=device, dtype=torch.float32
                 )
             elif noise is None:
                 noise = self.policy.model.sample_noise(self._noise_shape(bsize), device)
-            actions = euler_integrate(
-                self._velocity(pad_masks, past_key_values, state), noise, self.num_steps
-            )
+            actions = euler_integrate(self._velocity(prefix, state), noise, self.num_steps)
         return actions[..., : self.action_dim]
 
     @torch.no_grad()
@@ -303,8 +297,8 @@ class FlowSDEAdapter(PolicyAdapter):
         """[B, feature_dim]: the VLM prefix output's mean over valid image and language tokens (=
         ``VLAPrefix(pooling="mean")`` on the same policy, squeezed), detached."""
         with _eval_mode(self.policy):
-            out, valid, _, _, _ = self._prefix(batch)
-        return mean_pool(out.detach().float(), valid)
+            prefix, _ = self._prefix(batch)
+        return mean_pool(prefix.out.detach().float(), prefix.valid)
 
 
 class GaussianAdapter(PolicyAdapter):

@@ -67,7 +67,7 @@ from lerobot.envs.configs import EnvConfig
 from torch import Tensor
 
 import lerobot_wcm.envs.metaworld  # noqa: F401  (registers --env.type=metaworld_wcm)
-from lerobot_wcm.envs.vector import Pipeline, make_vector_env, stack_obs, task_strings
+from lerobot_wcm.envs.vector import Pipeline, make_vector_env, stack_obs, step_successes, task_strings
 from lerobot_wcm.rl.onpolicy import ppo
 from lerobot_wcm.rl.onpolicy.critics import CRITIC_TYPES, OnPolicyCritic, make_critic
 from lerobot_wcm.rl.onpolicy.gae import gae
@@ -527,12 +527,7 @@ def _train(
                 active = ~paused
                 it_steps += int(active.sum())
                 ended = (np.asarray(term) | np.asarray(trunc)) & active
-                succ = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)), dtype=bool).copy()
-                if "final_info" in info and ended.any():
-                    fin = info["final_info"]
-                    fin_succ = np.asarray(fin.get("is_success", np.zeros(n, dtype=bool)), dtype=bool)
-                    succ = np.where(ended, fin_succ, succ)
-                new = succ & active & ~ep_success
+                new = step_successes(info, ended) & active & ~ep_success
                 ep_success |= new
                 rewards[t] += torch.from_numpy(new.astype(np.float32))
                 ep_return += new
