@@ -1,145 +1,410 @@
-"""Off-policy RL on MetaWorld: behaviour cloning vs AWR with a single-frame critic vs AWR with WCM.
+"""Off-policy RL on MetaWorld: can a critic pick the better actions out of a mixed-quality buffer?
 
-    python benchmarks/offpolicy.py [--quick] [--json PATH] [--tasks drawer-open-v3] [--seeds 0 1] \
-        [--episodes_per_kind 40] [--critic_steps 400] [--policy_steps 1000] [--rollouts 30]
+    python benchmarks/offpolicy.py [--quick] [--tasks button-press-v3 handle-press-v3 door-open-v3] \
+        [--seeds 0 1 2] [--arms ...] [--rounds 2] [--jobs 2] \
+        [--json benchmarks/results/offpolicy.json] [--plot benchmarks/results/offpolicy.png]
 
-The data is `make-dataset metaworld`'s mixed-quality buffer (scripted successes, near-success,
-random-motion and stall failures), so plain behaviour cloning imitates failures too. For each seed:
+The env is ``--env.type=metaworld_wcm --env.obs_type=state`` (hand, objects and goal of the current
+frame, 20 fps, no rendering): CPU-sized, so that 3 tasks x 3 seeds x 7 arms x 2 rounds fit in hours.
+For each task and seed (each gets its own buffer, critics and policies; ACT reads no instruction):
 
-1. two critics are trained on the whole buffer with `lerobot-train --reward_model.type=wcm`: the
-   single-frame critic and WCM (lerobot_wcm.experiment.ABLATIONS);
-2. `lerobot-wcm label-advantages` labels the buffer with each critic's N-step advantages;
-3. three ACT policies (`weighted_act`, the same network and steps) are trained with `lerobot-train`:
-   `bc` (no weights), `single_frame` and `wcm` (`--sample_weighting.type=awr` on that critic's
-   advantages);
-4. each policy runs the same `--rollouts` episodes per task in simulation, from reset states that
-   the buffer does not hold (lerobot_wcm.rl.rollouts.evaluate_policy); the success rate is reported.
+1. **Buffer (round 0).** ``make-dataset metaworld --obs_type=state --demo_noise=...``: per group, a
+   scripted success, a stall and ``--demo_noise`` noisy demonstrations from its reset state, a
+   near-success and a random episode. An SFT policy (ACT trained on the buffer's successes) then runs
+   ``--sft_rollouts`` episodes with ``collect-rollouts``, merged into the buffer (kind ``rollout``).
+   This is the paper's buffer: SFT data, rollouts and typical failures.
+2. **Round 1.** ``label-returns``; three critics with ``lerobot-train --reward_model.type=wcm``
+   (``CRITICS``: single-frame, history with λ=0, WCM); ``label-advantages`` with the frozen
+   estimator; then one policy per arm (``ARMS``), all ACT of the same size, steps and seed:
+   ``bc`` (every episode), ``filtered_bc`` (the success episodes), ``awr_<critic>``
+   (``weighted_act``, ``--sample_weighting.type=awr``) and ``recap_<critic>`` (``recap_act``, the
+   advantage indicator, dropout 0.3, conditioned on positive at inference).
+3. **Round 2.** Each arm's round-1 policy collects ``--round_rollouts`` episodes, merged into the
+   buffer; that arm's critic (if any) is trained again on it, the advantages relabelled and the
+   policy trained again (from scratch, same steps).
+4. **Evaluation** of every policy with LeRobot's own ``lerobot-eval`` (deterministic: ACT's mean
+   chunk), ``--eval_episodes`` episodes from reset seeds that neither the buffer nor any rollout used.
 
-It prints mean ± sample std (ddof=1) of the success rate over seeds; `--json` writes
-{method: {"success_mean", "success_std", "seeds", "per_seed"}} (`success_std` is None for a single
-seed; `per_seed` maps each seed to its rate) and writes it atomically. Runs are resumable
-(finished steps are kept under --out_dir).
+**The estimator is chosen on a development task only** (``--dev_task``, seed 0, never reported):
+N-step with N in {1, 5, 10}, Monte Carlo and GAE(λ=0.95), each with per-task or per-episode
+normalisation (``ESTIMATORS`` x ``NORMALIZATIONS``), with the WCM critic and AWR; the best is frozen
+for every critic, arm and reported task. The development run also labels the buffer with every critic
+at N=10 (the estimator of the previous benchmark, where AWR with WCM scored 0 of 60) and plots the
+AWR weight along the successes by phase (``--phase_plot``).
+
+Every step is resumable (finished steps are kept under ``--out_dir``; a cell's result file marks it
+done) and ``--json`` is rewritten as each cell finishes, with every seed's per-episode successes. The
+report gives per task and arm the mean and sample std (ddof=1) over seeds and a 95% Wilson interval
+over all evaluation episodes. ``--jobs 2`` runs two cells side by side (one per core).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.experiment import (
-    ABLATIONS,
-    bin_path,
-    finish,
-    make_metaworld_data,
-    run,
-    train_critic,
-    write_json_atomic,
-)
+from lerobot_wcm.experiment import ABLATIONS, bin_path, run, success_summary, write_json_atomic
 
-METHODS = ("bc", "single_frame", "wcm")
-# A CPU-sized ACT: 32 px frames, a small transformer, 10-step chunks (half a second at 20 fps), and
-# a learning rate of 1e-4 for the whole network: ACT's 1e-5 suits a pretrained backbone, not a
-# from-scratch one trained for a thousand steps.
+CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["history_lambda0"], "wcm": ABLATIONS["wcm"]}
+CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "--reward_model.n_heads=4",
+                "--reward_model.dim_feedforward=256", "--reward_model.value_hidden_dim=128"]  # fmt: skip
+# The full grid is 8 arms; the issue's budget rule cuts RECAP to WCM and single-frame first.
+ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0", "recap_wcm")
+DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
+ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
+              "gae": ["--gae_lambda=0.95"]}  # fmt: skip
+NORMALIZATIONS = ("per_task", "per_episode")
+# A state-only ACT (the on-policy benchmark's SFT network): chunks of 10 actions, 5 executed.
 ACT_FLAGS = [
-    "--policy.type=weighted_act", "--policy.device=cpu", "--policy.push_to_hub=false",
-    "--policy.pretrained_backbone_weights=null", "--policy.dim_model=128", "--policy.n_heads=4",
-    "--policy.dim_feedforward=512", "--policy.n_encoder_layers=2", "--policy.n_decoder_layers=1",
-    "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.optimizer_lr=1e-4",
-    "--policy.optimizer_lr_backbone=1e-4",
+    "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.use_vae=false",
+    "--policy.pretrained_backbone_weights=null", "--policy.dim_model=64", "--policy.n_heads=4",
+    "--policy.dim_feedforward=256", "--policy.n_encoder_layers=2", "--policy.n_decoder_layers=1",
+    "--policy.chunk_size=10", "--policy.n_action_steps=5", "--policy.optimizer_lr=3e-4",
+    "--policy.optimizer_lr_backbone=3e-4", "--policy.dropout=0.0",
 ]
+AWR = ["--sample_weighting.type=awr", "--sample_weighting.extra_params={beta: 1.0, w_max: 20.0}"]
+# collect-rollouts --seed of each rollout set, and lerobot-eval's reset seeds: disjoint streams.
+SFT_ROLLOUT_SEED, ROUND_ROLLOUT_SEED, EVAL_SEED = 100, 200, 30_000_000
 PRESETS = {
-    False: {"episodes_per_kind": 40, "critic_steps": 400, "policy_steps": 1000, "rollouts": 30, "seeds": [0, 1]},
-    True: {"episodes_per_kind": 3, "critic_steps": 20, "policy_steps": 20, "rollouts": 2, "seeds": [0]},
-}
+    False: {"episodes_per_kind": 10, "demo_noise": [0.5, 1.0, 2.0], "sft_rollouts": 30, "round_rollouts": 30,
+            "critic_steps": 500, "policy_steps": 1000, "eval_episodes": 50, "seeds": [0, 1, 2]},
+    True: {"episodes_per_kind": 1, "demo_noise": [1.0], "sft_rollouts": 2, "round_rollouts": 2,
+           "critic_steps": 4, "policy_steps": 4, "eval_episodes": 2, "seeds": [0]},
+}  # fmt: skip
+EPISODE_LENGTH = 60
+_print_lock = threading.Lock()
 
 
-def label_advantages(critic: Path, data: Path, repo_id: str, out: Path, n_step: int, log: Path) -> tuple[Path, str]:
-    if not out.exists():
-        run([bin_path("lerobot-wcm"), "label-advantages", f"--critic={critic}", f"--dataset.repo_id={repo_id}",
-             f"--dataset.root={data}", f"--n_step={n_step}", "--device=cpu", f"--output_dir={out}",
-             f"--output_repo_id={repo_id}_advantages"], log)
-    return out, f"{repo_id}_advantages"
+def done(path: Path) -> bool:
+    return (path / "meta" / "info.json").is_file()
 
 
-def train_policy(data: Path, repo_id: str, out: Path, steps: int, seed: int, batch_size: int, extra: list[str], log: Path) -> Path:
-    policy = out / "checkpoints" / "last" / "pretrained_model"
-    if not policy.is_dir():
-        run([bin_path("lerobot-train"), *ACT_FLAGS, f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", *extra,
-             f"--output_dir={out}", f"--steps={steps}", f"--batch_size={batch_size}", "--num_workers=1",
-             f"--log_freq={max(steps // 10, 1)}", f"--save_freq={steps}", f"--seed={seed}", "--wandb.enable=false"], log)
-    return policy
+def trained(out: Path) -> bool:
+    """Whether a lerobot-train run finished; an interrupted one's folder is removed, to be run again
+    (lerobot-train refuses an existing output folder, and the dataset tools write atomically)."""
+    if (out / "checkpoints" / "last" / "pretrained_model").is_dir():
+        return True
+    if out.exists():
+        shutil.rmtree(out)
+    return False
 
 
-def summarize(per_seed: dict[int, float]) -> dict:
-    """Mean and sample std (ddof=1; None for one seed) of the success rates, with every seed's value."""
-    v = np.array(list(per_seed.values()), dtype=float)
-    return {
-        "success_mean": float(v.mean()),
-        "success_std": float(v.std(ddof=1)) if len(v) > 1 else None,
-        "seeds": len(v),
-        "per_seed": {str(seed): rate for seed, rate in per_seed.items()},
-    }
+class Cell:
+    """One (task, seed): its buffer, critics, policies and evaluations under ``root``."""
+
+    def __init__(self, task: str, seed: int, cfg: dict, root: Path):
+        self.task, self.seed, self.cfg, self.root = task, seed, cfg, root
+        self.logs = root / "logs"
+
+    def log(self, name: str) -> Path:
+        return self.logs / f"{name}.log"
+
+    # ---- data ---------------------------------------------------------------------------------
+    def buffer(self) -> Path:
+        """Round 0: the generated mixed-quality buffer, plus the SFT policy's rollouts."""
+        gen, merged = self.root / "data" / "generated", self.root / "data" / "round0"
+        if not done(gen):
+            noise = ",".join(str(x) for x in self.cfg["demo_noise"])
+            run([bin_path("lerobot-wcm"), "make-dataset", "metaworld", f"--output_dir={gen}", "--repo_id=local/gen",
+                 f"--tasks=[{self.task}]", f"--episodes_per_kind={self.cfg['episodes_per_kind']}", "--obs_type=state",
+                 f"--demo_noise=[{noise}]", f"--seed={self.seed}", f"--max_steps={EPISODE_LENGTH}"], self.log("make_dataset"))
+        if not done(merged):
+            sft = self.train_policy("sft", gen, "local/gen", [f"--dataset.episodes={episodes_flag(gen)}"], "weighted_act")
+            self.collect(sft, gen, merged, self.cfg["sft_rollouts"], SFT_ROLLOUT_SEED + self.seed, "sft_rollouts")
+        return merged
+
+    def collect(self, policy: Path, buffer: Path, out: Path, episodes: int, seed: int, name: str) -> None:
+        if not done(out):
+            run([bin_path("lerobot-wcm"), "collect-rollouts", f"--policy={policy}", f"--tasks=[{self.task}]",
+                 f"--episodes={episodes}", "--obs_type=state", f"--max_steps={EPISODE_LENGTH}", f"--seed={seed}",
+                 "--num_envs=10", "--device=cpu", "--merge_with.repo_id=local/buffer", f"--merge_with.root={buffer}",
+                 f"--output_dir={out}", "--repo_id=local/buffer"], self.log(name))  # fmt: skip
+
+    def returns(self, buffer: Path) -> Path:
+        out = buffer.with_name(buffer.name + "_returns")
+        if not done(out):
+            run([bin_path("lerobot-wcm"), "label-returns", "--dataset.repo_id=local/buffer", f"--dataset.root={buffer}",
+                 f"--output_dir={out}", "--output_repo_id=local/returns"], self.log(f"returns_{buffer.name}"))
+        return out
+
+    # ---- critic and advantages ----------------------------------------------------------------
+    def critic(self, name: str, returns: Path, tag: str) -> Path:
+        out = self.root / f"critic_{name}_{tag}"
+        if not trained(out):
+            run([bin_path("lerobot-train"), "--reward_model.type=wcm", "--reward_model.device=cpu",
+                 "--reward_model.text_encoder=null", "--reward_model.optimizer_lr=1e-3", *CRITIC_FLAGS, *CRITICS[name],
+                 "--dataset.repo_id=local/returns", f"--dataset.root={returns}", f"--steps={self.cfg['critic_steps']}",
+                 "--batch_size=32", "--num_workers=0", f"--log_freq={max(self.cfg['critic_steps'] // 10, 1)}",
+                 f"--save_freq={self.cfg['critic_steps']}", f"--seed={self.seed}", f"--output_dir={out}",
+                 f"--job_name={out.name}"], self.log(out.name))  # fmt: skip
+        return out
+
+    def advantages(self, critic: Path, returns: Path, estimator: str, normalize: str) -> Path:
+        out = self.root / f"adv_{critic.name}_{estimator}_{normalize}"
+        if not done(out):
+            run([bin_path("lerobot-wcm"), "label-advantages", f"--critic={critic}", "--dataset.repo_id=local/returns",
+                 f"--dataset.root={returns}", *ESTIMATORS[estimator], f"--normalize={normalize}", "--device=cpu",
+                 f"--output_dir={out}", "--output_repo_id=local/advantages"], self.log(out.name))  # fmt: skip
+        return out
+
+    # ---- policies -----------------------------------------------------------------------------
+    def train_policy(self, name: str, data: Path, repo_id: str, extra: list[str], policy_type: str) -> Path:
+        out = self.root / f"policy_{name}"
+        policy = out / "checkpoints" / "last" / "pretrained_model"
+        if not trained(out):
+            steps = self.cfg["policy_steps"]
+            run([bin_path("lerobot-train"), f"--policy.type={policy_type}", *ACT_FLAGS, f"--dataset.repo_id={repo_id}",
+                 f"--dataset.root={data}", *extra, f"--output_dir={out}", f"--steps={steps}", "--batch_size=64",
+                 "--num_workers=0", f"--log_freq={max(steps // 10, 1)}", f"--save_freq={steps}", f"--seed={self.seed}",
+                 "--wandb.enable=false"], self.log(out.name))  # fmt: skip
+        return policy
+
+    def evaluate(self, policy: Path, name: str) -> list[bool]:
+        out = self.root / f"eval_{name}"
+        info = out / "eval_info.json"
+        if not info.is_file():
+            n = self.cfg["eval_episodes"]
+            run([bin_path("lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu", "--env.type=metaworld_wcm",
+                 f"--env.task={self.task}", "--env.obs_type=state", f"--env.episode_length={EPISODE_LENGTH}",
+                 f"--eval.n_episodes={n}", f"--eval.batch_size={min(10, n)}", "--eval.use_async_envs=false",
+                 f"--seed={EVAL_SEED + 1000 * self.seed}", f"--output_dir={out}"], self.log(out.name))  # fmt: skip
+        return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
+
+    def arm(self, arm: str, buffer: Path, estimator: tuple[str, str], tag: str) -> Path:
+        """Train `arm` on `buffer` (unlabelled); returns the policy."""
+        returns = self.returns(buffer)
+        if arm == "bc":
+            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
+        if arm == "filtered_bc":
+            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={episodes_flag(returns)}"],
+                                     "weighted_act")  # fmt: skip
+        method, critic_name = arm.split("_", 1)
+        adv = self.advantages(self.critic(critic_name, returns, tag), returns, *estimator)
+        if method == "awr":
+            return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", AWR, "weighted_act")
+        return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", ["--policy.indicator_dropout=0.3"], "recap_act")
+
+
+def episodes_flag(root: Path) -> str:
+    """`--dataset.episodes` value: the buffer's success episodes (filtered BC)."""
+    from lerobot_wcm.data.label_returns import success_episodes
+
+    return json.dumps(success_episodes(root)).replace(" ", "")
+
+
+def say(text: str) -> None:
+    with _print_lock:
+        print(text, flush=True)
+
+
+def prepare(cell: Cell, arms: list[str]) -> None:
+    """Round 1's steps that do not depend on the advantage estimator (the buffer, the critics, the BC
+    arms), so that a cell need not wait idle for the development run."""
+    returns = cell.returns(cell.buffer())
+    for name in dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))):
+        cell.critic(name, returns, "r1")
+    for arm in ("bc", "filtered_bc"):
+        if arm in arms:
+            cell.evaluate(cell.arm(arm, cell.buffer(), ("n10", "per_task"), "r1"), f"{arm}_r1")
+
+
+def run_round(cell: Cell, arms: list[str], r: int, estimator: tuple[str, str]) -> dict[str, list[bool]]:
+    """Round `r` of every arm (round r > 1 needs round r - 1's policies); returns {arm: per-episode successes}."""
+    result_file = cell.root / f"result_r{r}.json"
+    if result_file.is_file():
+        return json.loads(result_file.read_text())
+    out: dict[str, list[bool]] = {}
+    for arm in arms:
+        buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
+        if r > 1:  # the previous round's policy collects rollouts into the previous round's buffer
+            previous = cell.root / f"policy_{arm}_r{r - 1}" / "checkpoints" / "last" / "pretrained_model"
+            before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
+            cell.collect(previous, before, buffer, cell.cfg["round_rollouts"], ROUND_ROLLOUT_SEED + 10 * r + cell.seed,
+                         f"rollouts_r{r}_{arm}")  # fmt: skip
+        out[arm] = cell.evaluate(cell.arm(arm, buffer, estimator, f"r{r}"), f"{arm}_r{r}")
+        say(f"{cell.task} seed {cell.seed} round {r} {arm:<20} success {np.mean(out[arm]):.2f}")
+    write_json_atomic(result_file, out)
+    return out
+
+
+def select_estimator(cell: Cell) -> dict:
+    """The development run: every (estimator, normalisation) with WCM + AWR; returns its record."""
+    record_file = cell.root / "selection.json"
+    if record_file.is_file():
+        return json.loads(record_file.read_text())
+    returns = cell.returns(cell.buffer())
+    critics = {name: cell.critic(name, returns, "r1") for name in CRITICS}
+    for critic in critics.values():  # the previous benchmark's estimator, for the phase analysis
+        cell.advantages(critic, returns, "n10", "per_task")
+    scores = {}
+    for est in ESTIMATORS:
+        for norm in NORMALIZATIONS:
+            adv = cell.advantages(critics["wcm"], returns, est, norm)
+            policy = cell.train_policy(f"dev_awr_wcm_{est}_{norm}", adv, "local/advantages", AWR, "weighted_act")
+            scores[f"{est}/{norm}"] = cell.evaluate(policy, f"dev_awr_wcm_{est}_{norm}")
+            say(f"dev {cell.task}: AWR-WCM with {est}/{norm}: success {np.mean(scores[f'{est}/{norm}']):.2f}")
+    # The first best in the grid's order (simplest first) wins a tie.
+    best = max(scores, key=lambda k: np.mean(scores[k]))
+    record = {"task": cell.task, "seed": cell.seed, "scores": {k: {"success_rate": float(np.mean(v)), "successes": v}
+              for k, v in scores.items()}, "chosen": best}  # fmt: skip
+    write_json_atomic(record_file, record)
+    return record
+
+
+def phase_weights(adv_root: Path, bins: int = 4) -> dict:
+    """Mean advantage and AWR weight by phase (quarters of each success episode's length), as
+    lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats)."""
+    import pandas as pd
+    import torch
+
+    from lerobot_wcm.constants import ADVANTAGE_KEY, EPISODE_KIND_KEY, SUCCESS_KEY
+    from lerobot_wcm.rl.awr import AWR_DEFAULTS, awr_weights
+
+    frames = pd.concat(pd.read_parquet(p) for p in sorted((adv_root / "data").glob("*/*.parquet")))
+    stats = json.loads((adv_root / "meta" / "stats.json").read_text())[ADVANTAGE_KEY]
+    adv = np.stack(frames[ADVANTAGE_KEY].to_numpy()).reshape(-1)
+    std_adv = (adv - stats["mean"][0]) / stats["std"][0]
+    frames = frames.assign(adv=adv, weight=awr_weights(torch.as_tensor(std_adv), **AWR_DEFAULTS).numpy(),
+                           success=np.stack(frames[SUCCESS_KEY].to_numpy()).reshape(-1),
+                           kind=np.stack(frames[EPISODE_KIND_KEY].to_numpy()).reshape(-1))  # fmt: skip
+    ep = frames.groupby("episode_index")
+    frames["phase"] = np.minimum((ep.cumcount() / ep["frame_index"].transform("size") * bins).astype(int), bins - 1)
+    wins = frames[frames.groupby("episode_index")["success"].transform("max").astype(bool)]
+    by_phase = wins.groupby("phase")[["adv", "weight"]].mean()
+    return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
+            "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum())}  # fmt: skip
+
+
+def report(results: dict, arms: list[str]) -> dict:
+    """Per round, task and arm: success_summary over the seeds that finished."""
+    table: dict = {}
+    for r in sorted({r for cells in results.values() for c in cells.values() for r in c}):
+        for task, cells in results.items():
+            for arm in arms:
+                per_seed = {int(s): c[r][arm] for s, c in cells.items() if r in c and arm in c[r]}
+                if per_seed:
+                    table.setdefault(r, {}).setdefault(task, {})[arm] = success_summary(per_seed)
+    return table
+
+
+def plot(table: dict, phases: dict, path: Path) -> None:
+    from lerobot_wcm.evaluation.plots import pyplot
+
+    plt = pyplot()
+    tasks = sorted({t for r in table.values() for t in r})
+    rounds = sorted(table)
+    n = len(tasks) + (2 if phases else 0)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=False):
+        for j, r in enumerate(rounds):
+            rows = table[r].get(task, {})
+            names = list(rows)
+            x = np.arange(len(names)) + 0.38 * j
+            mean = np.array([rows[a]["success_mean"] for a in names])
+            lo = mean - np.array([rows[a]["wilson95"][0] for a in names])
+            hi = np.array([rows[a]["wilson95"][1] for a in names]) - mean
+            ax.bar(x, mean, 0.36, yerr=[lo, hi], capsize=2, label=f"round {r}")
+            ax.set_xticks(np.arange(len(names)) + 0.19 * (len(rounds) - 1), names, rotation=60, ha="right", fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_title(f"{task} (95% Wilson)", fontsize=9)
+        ax.legend(fontsize=7)
+    if phases:
+        for ax, key, label in zip(axes[0][-2:], ("advantage", "weight"), ("mean advantage", "mean AWR weight"), strict=True):
+            for name, p in phases.items():
+                ax.plot(np.arange(len(p[key])) + 1, p[key], marker="o", label=name)
+            ax.set_xticks(np.arange(len(p[key])) + 1)
+            ax.set_xlabel("quarter of the success episodes")
+            ax.set_ylabel(f"{label} (N=10)")
+            ax.set_title(f"dev task: {label} along successes", fontsize=9)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke run of every step (numbers are meaningless)")
     parser.add_argument("--json", type=Path)
-    parser.add_argument("--out_dir", type=Path, default=Path("outputs/offpolicy"))
-    parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3"])
-    parser.add_argument("--image_size", type=int, default=32)
-    parser.add_argument("--episodes_per_kind", type=int)
-    parser.add_argument("--critic_steps", type=int)
-    parser.add_argument("--policy_steps", type=int)
-    parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--n_step", type=int, default=10)
-    parser.add_argument("--awr_beta", type=float, default=1.0)
-    parser.add_argument("--rollouts", type=int, help="evaluation episodes per task and policy")
+    parser.add_argument("--plot", type=Path)
+    parser.add_argument("--out_dir", type=Path, default=Path("outputs/offpolicy_v2"))
+    parser.add_argument("--tasks", nargs="+", default=["button-press-v3", "handle-press-v3", "door-open-v3"])
+    parser.add_argument("--dev_task", default="drawer-open-v3")
+    parser.add_argument("--arms", nargs="+", default=DEFAULT_ARMS, choices=ALL_ARMS)
+    parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--seeds", type=int, nargs="+")
+    parser.add_argument("--estimator", help="skip the development run: EST/NORM, e.g. n10/per_task")
+    parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
     args = parser.parse_args()
-    cfg = {k: getattr(args, k) if getattr(args, k, None) is not None else v for k, v in PRESETS[args.quick].items()}
-    out = args.out_dir / f"{len(args.tasks)}tasks_{cfg['episodes_per_kind']}eps_{args.image_size}px"
+    if args.dev_task in args.tasks:
+        parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
+    cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {})}
+    out = args.out_dir / ("quick" if args.quick else "full")
     start = time.perf_counter()
+    results: dict[str, dict[str, dict]] = {task: {} for task in args.tasks}
+    dev = Cell(args.dev_task, 0, cfg, out / "dev" / args.dev_task)
 
-    from lerobot_wcm.rl.rollouts import evaluate_policy
+    def write() -> None:
+        table = report(results, args.arms)
+        phases = {}
+        for name in CRITICS:
+            adv = dev.root / f"adv_critic_{name}_r1_n10_per_task"
+            if done(adv):
+                phases[name] = phase_weights(adv)
+        selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
+        payload = {"settings": {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks,
+                                "dev_task": args.dev_task},
+                   "selection": selection, "phases_dev_n10": phases, "table": table, "per_episode": results}  # fmt: skip
+        if args.json:
+            write_json_atomic(args.json, payload)
+        if args.plot and table:
+            plot(table, phases, args.plot)
 
-    data, repo_id = make_metaworld_data(out / "data", args.tasks, cfg["episodes_per_kind"], args.image_size, "local/offpolicy")
-    budget = f"critic{cfg['critic_steps']}_policy{cfg['policy_steps']}_bs{args.batch_size}_beta{args.awr_beta}"
-    awr = ["--sample_weighting.type=awr", f"--sample_weighting.extra_params={{beta: {args.awr_beta}, w_max: 20.0}}"]
-    success: dict[str, dict[int, float]] = {m: {} for m in METHODS}
-    for seed in cfg["seeds"]:
-        run_dir = out / budget / f"seed{seed}"
-        inputs = {"bc": (data, repo_id, [])}
-        for critic in METHODS[1:]:
-            critic_dir = run_dir / f"critic_{critic}"
-            if not (critic_dir / "checkpoints").is_dir():
-                train_critic(data, repo_id, None, ABLATIONS[critic] + [f"--reward_model.image_size={args.image_size}"],
-                             critic_dir, cfg["critic_steps"], seed, args.batch_size, log=run_dir / f"critic_{critic}.log")
-            adv, adv_repo = label_advantages(critic_dir, data, repo_id, run_dir / f"data_{critic}", args.n_step,
-                                             run_dir / f"advantages_{critic}.log")
-            inputs[critic] = (adv, adv_repo, awr)
-        for method, (root, rid, extra) in inputs.items():
-            result_file = run_dir / f"policy_{method}" / "rollouts.json"
-            if not result_file.is_file():
-                policy = train_policy(root, rid, run_dir / f"policy_{method}", cfg["policy_steps"], seed, args.batch_size,
-                                      extra, run_dir / f"policy_{method}.log")
-                result = evaluate_policy(policy, args.tasks, cfg["rollouts"], seed=1000 + seed, image_size=args.image_size)
-                write_json_atomic(result_file, result)  # its presence marks the step done: never half-written
-            success[method][seed] = json.loads(result_file.read_text())["success_rate"]
-            print(f"seed {seed} {method:<13} success {success[method][seed]:.3f}", flush=True)
+    lock = threading.Lock()
+    with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
+        if args.estimator:
+            chosen = pool.submit(lambda: {"chosen": args.estimator})
+        else:
+            chosen = pool.submit(select_estimator, dev)  # first, so that no cell waits on a queued job
 
-    results = {m: summarize(v) for m, v in success.items()}
-    print(f"\nSuccess rate over {cfg['rollouts']} rollouts per task ({', '.join(args.tasks)}), mean ± sample std over seeds "
-          f"{cfg['seeds']}; ACT trained {cfg['policy_steps']} steps, critics {cfg['critic_steps']} steps:")
-    for m, r in results.items():
-        std = f"{r['success_std']:.3f}" if r["success_std"] is not None else "n/a"
-        per_seed = [round(v, 3) for v in r["per_seed"].values()]
-        print(f"  {m:<13} {r['success_mean']:.3f} ± {std}   per seed {per_seed}")
-    finish(results, args.json, start)
+        def cell_job(task: str, seed: int, r: int, before) -> None:
+            if before is not None:
+                before.result()  # round r - 1 of this cell
+            cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
+            if r == 1:
+                prepare(cell, args.arms)
+            est, norm = chosen.result()["chosen"].split("/")
+            res = run_round(cell, args.arms, r, (est, norm))
+            with lock:
+                results[task].setdefault(str(seed), {})[str(r)] = res
+                write()
+
+        # Round 1 of every cell is queued before any round 2: the whole round-1 table comes first.
+        jobs: dict[tuple, object] = {}
+        for r in range(1, args.rounds + 1):
+            for s in cfg["seeds"]:
+                for t in args.tasks:
+                    jobs[t, s, r] = pool.submit(cell_job, t, s, r, jobs.get((t, s, r - 1)))
+        chosen.result()
+        with lock:
+            write()
+        for j in jobs.values():
+            j.result()
+    table = report(results, args.arms)
+    print(f"\nSuccess ({cfg['eval_episodes']} lerobot-eval episodes per seed; mean ± sample std over seeds [95% Wilson]):")
+    for r, tasks in table.items():
+        for task, rows in tasks.items():
+            for arm, s in rows.items():
+                std = f"{s['success_std']:.3f}" if s["success_std"] is not None else "n/a"
+                lo, hi = s["wilson95"]
+                print(f"  round {r} {task:<18} {arm:<20} {s['success_mean']:.3f} ± {std} [{lo:.3f}, {hi:.3f}]")
+    print(f"Done in {time.perf_counter() - start:.0f} s.")
 
 
 if __name__ == "__main__":

@@ -33,13 +33,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.experiment import bin_path, finish, run, write_json_atomic
+from lerobot_wcm.experiment import bin_path, finish, run, success_summary, write_json_atomic
 
 ARMS = {
     "mlp": ["--critic.type=mlp"],
@@ -122,28 +121,6 @@ def evaluate(policy: Path, task: str, seed: int, args: argparse.Namespace, out: 
              f"--seed={EVAL_SEED + 1000 * seed}", f"--output_dir={out}"], log)
     info = json.loads(info_file.read_text())
     return [bool(s) for s in info["per_task"][0]["metrics"]["successes"]]
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial rate."""
-    if n == 0:
-        return math.nan, math.nan
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
-
-
-def summarize(per_seed: dict[int, list[bool]]) -> dict:
-    rates = np.array([np.mean(v) for v in per_seed.values()])
-    k, n = sum(sum(v) for v in per_seed.values()), sum(len(v) for v in per_seed.values())
-    lo, hi = wilson(k, n)
-    return {
-        "success_mean": float(rates.mean()),
-        "success_std": float(rates.std(ddof=1)) if len(rates) > 1 else None,
-        "wilson95": [lo, hi], "episodes": n, "seeds": len(rates),
-        "per_seed": {str(s): float(np.mean(v)) for s, v in per_seed.items()},
-    }  # fmt: skip
 
 
 def auc_summary(curves: dict[str, dict]) -> dict:
@@ -269,7 +246,7 @@ def main() -> None:
                 curves[arm][str(seed)] = curve(run_dir / f"ppo_{arm}" / "logs.jsonl")
                 finals[arm][seed] = evaluate(policy, task, seed, args, run_dir / f"eval_{arm}", run_dir / f"eval_{arm}.log")
                 print(f"{task} seed {seed} {arm:<12} success {np.mean(finals[arm][seed]):.3f}", flush=True)
-        results["tasks"][task] = {"demos_kept": demos_kept, "final": {k: summarize(v) for k, v in finals.items()},
+        results["tasks"][task] = {"demos_kept": demos_kept, "final": {k: success_summary(v) for k, v in finals.items()},
                                   "train_auc": {arm: auc_summary(c) for arm, c in curves.items()},
                                   "curves": curves}  # fmt: skip
         if args.json:  # written after each task: a partial table survives an interrupted run

@@ -26,7 +26,10 @@ EPISODE_KINDS = ("success", "near_success", "random", "stall")
 # A learned policy's episode, recorded by `lerobot-wcm collect-rollouts`. Appended, so that the
 # codes of the generated kinds stay what existing datasets hold.
 ROLLOUT_KIND = "rollout"
-ALL_EPISODE_KINDS = (*EPISODE_KINDS, ROLLOUT_KIND)
+# A scripted demonstration with Gaussian action noise (`make-dataset metaworld --demo_noise=[...]`):
+# it succeeds slowly, barely or not at all. Appended after "rollout" for the same reason.
+NOISY_KIND = "noisy"
+ALL_EPISODE_KINDS = (*EPISODE_KINDS, ROLLOUT_KIND, NOISY_KIND)
 
 # Columns written by `label-advantages`, and its record and histogram next to info.json.
 VALUE_KEY = "value"

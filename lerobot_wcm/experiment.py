@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shlex
 import subprocess
@@ -183,6 +184,30 @@ def critic_values(critic: Path, dataset: Path, repo_id: str, episodes: list[int]
         return episode_values(model, pre, data), gamma
     finally:
         torch.set_num_threads(threads)
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial rate."""
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def success_summary(per_seed: dict[int, list[bool]]) -> dict:
+    """Success over seeds (each seed's episodes): mean and sample std (ddof=1; None for one seed) of
+    the per-seed rates, and a 95% Wilson interval over all episodes pooled."""
+    rates = np.array([np.mean(v) for v in per_seed.values()])
+    k, n = sum(sum(v) for v in per_seed.values()), sum(len(v) for v in per_seed.values())
+    lo, hi = wilson(k, n)
+    return {
+        "success_mean": float(rates.mean()),
+        "success_std": float(rates.std(ddof=1)) if len(rates) > 1 else None,
+        "wilson95": [lo, hi], "episodes": n, "seeds": len(rates),
+        "per_seed": {str(s): float(np.mean(v)) for s, v in per_seed.items()},
+    }  # fmt: skip
 
 
 def finish(results: dict, json_path: Path | None, start: float) -> None:

@@ -1,4 +1,4 @@
-"""`label-advantages`: the N-step arithmetic, the percentile thresholds, and the labelled copy."""
+"""`label-advantages`: the N-step and GAE arithmetic, normalisation, the percentile thresholds, and the labelled copy."""
 
 from __future__ import annotations
 
@@ -8,7 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from lerobot_wcm.data.advantages import n_step_advantages, positive_thresholds
+from lerobot_wcm.data.advantages import (
+    gae_advantages,
+    n_step_advantages,
+    normalize_advantages,
+    positive_thresholds,
+)
 from lerobot_wcm.data.returns import discounted_returns, episode_rewards
 
 
@@ -234,3 +239,123 @@ def test_perfect_critic_gives_zero_monte_carlo_advantage(trained, labelled_datas
     out = label_advantages(cfg)
     df = pd.concat(pd.read_parquet(f) for f in sorted((out / "data").rglob("*.parquet")))
     np.testing.assert_allclose(df["advantage"].to_numpy(), 0.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.9])
+def test_gae_at_lambda_0_and_1_is_the_one_step_and_the_monte_carlo_advantage(gamma):
+    rng = np.random.default_rng(1)
+    rewards = episode_rewards(8, success=False, c_fail=20)
+    values = rng.normal(size=8)
+    np.testing.assert_allclose(gae_advantages(values, rewards, 0.0, gamma), n_step_advantages(values, rewards, 1, gamma), atol=1e-12)
+    np.testing.assert_allclose(gae_advantages(values, rewards, 1.0, gamma), n_step_advantages(values, rewards, math.inf, gamma), atol=1e-12)
+
+
+def test_hand_made_gae():
+    rewards = np.array([-1.0, -1.0, 0.0])
+    values = np.array([-1.5, -0.5, 0.5])
+    # γ = 0.9, λ = 0.5: δ = [-1 - 0.45 + 1.5, -1 + 0.45 + 0.5, 0 - 0.5] = [0.05, -0.05, -0.5], γλ = 0.45.
+    a2 = -0.5
+    a1 = -0.05 + 0.45 * a2
+    a0 = 0.05 + 0.45 * a1
+    np.testing.assert_allclose(gae_advantages(values, rewards, 0.5, 0.9), [a0, a1, a2])
+    np.testing.assert_allclose([a0, a1, a2], [-0.07375, -0.275, -0.5])
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.7, 1.0])
+def test_a_perfect_critic_has_zero_gae(lam):
+    rewards = episode_rewards(9, success=True, c_fail=30)
+    np.testing.assert_allclose(gae_advantages(discounted_returns(rewards, 0.95), rewards, lam, 0.95), 0.0, atol=1e-12)
+
+
+def test_normalize_standardises_each_group_and_a_constant_group_is_zero():
+    rng = np.random.default_rng(2)
+    adv = np.concatenate([rng.normal(3, 2, 50), np.full(7, 4.2), rng.normal(-1, 0.1, 20)])
+    groups = np.array([0] * 50 + [1] * 7 + [2] * 20)
+    out = normalize_advantages(adv, groups)
+    for g in (0, 2):
+        assert out[groups == g].mean() == pytest.approx(0, abs=1e-12) and out[groups == g].std() == pytest.approx(1)
+    np.testing.assert_array_equal(out[groups == 1], 0.0)  # the std floor: zeros, not NaN
+
+
+def test_estimator_flags_are_checked_before_anything_is_loaded(tmp_path):
+    # Validation runs first: the critic path does not even exist.
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages, main
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    def run(**kw):
+        return label_advantages(LabelAdvantagesConfig(critic=str(tmp_path / "nope"), dataset=DatasetSource("x", str(tmp_path)), output_dir=tmp_path / "o", **kw))
+
+    # An explicit --n_step, even the default 10, next to --gae_lambda is two estimators.
+    for n in (10, math.inf):
+        with pytest.raises(ValueError, match=r"--n_step=.* and --gae_lambda=0\.9 pick two advantage estimators"):
+            run(n_step=n, gae_lambda=0.9)
+    for lam in (-0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match=r"--gae_lambda must be in \[0, 1\]"):
+            run(gae_lambda=lam)
+    with pytest.raises(ValueError, match="--normalize must be one of"):
+        run(normalize="global")
+    with pytest.raises(ValueError, match="pick two advantage estimators"):
+        main([f"--critic={tmp_path / 'nope'}", "--dataset.repo_id=x", "--n_step=10", "--gae_lambda=0.95", f"--output_dir={tmp_path / 'o'}"])
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_cli_still_parses_n_step_10_and_inf():
+    import draccus
+
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, estimator_name
+
+    base = ["--critic=c", "--dataset.repo_id=x", "--output_dir=o"]
+    cfgs = {a: draccus.parse(LabelAdvantagesConfig, args=[*base, *a]) for a in [(), ("--n_step=10",), ("--n_step=inf",), ("--gae_lambda=0.95",)]}
+    assert [(c.n_step, c.gae_lambda, c.normalize, estimator_name(c)) for c in cfgs.values()] == [
+        (None, None, "none", "n_step"), (10, None, "none", "n_step"), (math.inf, None, "none", "monte_carlo"), (None, 0.95, "none", "gae"),
+    ]
+
+
+def _read_copy(out):
+    import pandas as pd
+
+    df = pd.concat(pd.read_parquet(f) for f in sorted((out / "data").rglob("*.parquet"))).sort_values("index")
+    return df, json.loads((out / "meta" / "wcm_advantages.json").read_text())
+
+
+def test_per_episode_normalisation_standardises_each_episode_before_thresholding(trained, labelled_dataset, tmp_path):
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(labelled_dataset)), output_dir=tmp_path / "o", normalize="per_episode")
+    df, record = _read_copy(label_advantages(cfg))
+    assert record["normalize"] == "per_episode" and record["estimator"] == "n_step" and record["n_step"] == 10 and record["gae_lambda"] is None
+    for e, ep in df.groupby("episode_index"):
+        a = ep["advantage"].to_numpy(np.float64)
+        assert np.isfinite(a).all() and a.mean() == pytest.approx(0, abs=1e-5), e
+        assert a.std() == pytest.approx(1, abs=1e-4) or np.allclose(a, 0, atol=1e-5), e
+    # The thresholds are on the normalised scale.
+    tasks = df["task_index"].map({int(i): t for t, i in zip(*_tasks(labelled_dataset), strict=True)})
+    thr = tasks.map(record["thresholds"]).to_numpy(np.float32)
+    np.testing.assert_array_equal(df["advantage_positive"].to_numpy(), df["advantage"].to_numpy() > thr)
+    for task, frac in record["fraction_positive_by_task"].items():
+        assert frac == pytest.approx(0.3, abs=0.05), task
+
+
+def _tasks(root):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    tasks = LeRobotDatasetMetadata("x", root=root).tasks
+    return list(tasks.index), [int(i) for i in tasks["task_index"]]
+
+
+def test_gae_labelling_records_the_estimator_and_matches_gae_advantages(trained, labelled_dataset, tmp_path):
+    from lerobot_wcm.critic.loading import load_critic
+    from lerobot_wcm.data.advantages import LabelAdvantagesConfig, label_advantages
+    from lerobot_wcm.data.dataset_io import DatasetSource
+
+    cfg = LabelAdvantagesConfig(critic=str(trained), dataset=DatasetSource("x", str(labelled_dataset)), output_dir=tmp_path / "o", gae_lambda=0.9)
+    df, record = _read_copy(label_advantages(cfg))
+    assert record["estimator"] == "gae" and record["gae_lambda"] == 0.9 and record["n_step"] is None and record["normalize"] == "none"
+    definition = load_critic(trained)[0].config.return_definition
+    names, indices = _tasks(labelled_dataset)
+    ep = df[df["episode_index"] == 2]
+    task = names[indices.index(int(ep["task_index"].iloc[0]))]
+    scale, _ = definition.scale_offset(task)
+    raw = gae_advantages(definition.denormalize(ep["value"].to_numpy(), task), ep["reward"].to_numpy(), 0.9, definition.gamma)
+    np.testing.assert_allclose(ep["advantage"].to_numpy(), scale * raw, rtol=1e-4, atol=1e-5)

@@ -89,14 +89,31 @@ def test_aggregate_sample_std_per_seed_values_and_counts(bench):
     assert "n/a" in bench.format_table({"wcm": one})
 
 
-def test_offpolicy_summary_uses_the_sample_std():
+def test_success_summary_uses_the_sample_std_and_wilson_intervals():
+    from lerobot_wcm.experiment import success_summary, wilson
+
+    r = success_summary({0: [True] * 5 + [False] * 1, 1: [True] * 1 + [False] * 5})
+    assert r["success_mean"] == pytest.approx(0.5) and r["success_std"] == pytest.approx(np.std([5 / 6, 1 / 6], ddof=1))
+    assert r["seeds"] == 2 and r["episodes"] == 12 and r["per_seed"] == {"0": 5 / 6, "1": 1 / 6}
+    assert r["wilson95"] == pytest.approx(wilson(6, 12))
+    assert success_summary({0: [True, False]})["success_std"] is None
+    # Known values: 0 of 50 still allows up to 7.1%; 25 of 50 is 0.366-0.634.
+    assert wilson(0, 50) == pytest.approx((0.0, 0.0713), abs=1e-4)
+    assert wilson(25, 50) == pytest.approx((0.3664, 0.6336), abs=1e-4)
+
+
+def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
     spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
     offpolicy = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(offpolicy)
-    r = offpolicy.summarize({0: 0.8333333333333334, 1: 0.23333333333333334})
-    assert r["success_mean"] == pytest.approx(0.5333333) and r["success_std"] == pytest.approx(0.6 / np.sqrt(2))
-    assert r["seeds"] == 2 and r["per_seed"] == {"0": 0.8333333333333334, "1": 0.23333333333333334}
-    assert offpolicy.summarize({0: 0.5})["success_std"] is None
+    results = {"a": {"0": {"1": {"bc": [True, False], "awr_wcm": [True, True]}, "2": {"bc": [False, False]}},
+                     "1": {"1": {"bc": [True, True]}}},
+               "b": {}}  # fmt: skip
+    table = offpolicy.report(results, ["bc", "awr_wcm"])
+    assert set(table) == {"1", "2"} and set(table["1"]) == {"a"}  # task b has no finished cell yet
+    assert table["1"]["a"]["bc"]["per_seed"] == {"0": 0.5, "1": 1.0} and table["1"]["a"]["bc"]["episodes"] == 4
+    assert table["1"]["a"]["awr_wcm"]["seeds"] == 1 and table["2"]["a"]["bc"]["success_mean"] == 0.0
+    assert offpolicy.DEFAULT_ARMS == [a for a in offpolicy.ALL_ARMS if a != "recap_lambda0"]
 
 
 def test_write_json_atomic_replaces_whole_files_only(tmp_path):
@@ -123,5 +140,5 @@ def test_stored_results_carry_sample_stds():
                 stat = critic[m]
                 assert stat["seeds"] == 3 and "std_note" in stat
                 assert stat["std"] == pytest.approx(stat["std_population"] * np.sqrt(3 / 2))
-    for r in json.loads((results / "offpolicy.json").read_text()).values():
+    for r in json.loads((results / "offpolicy_v1_pixels.json").read_text()).values():
         assert r["success_std"] == pytest.approx(np.std(list(r["per_seed"].values()), ddof=1))

@@ -207,3 +207,67 @@ def test_existing_output_dir_is_refused(tmp_path):
 def test_task_instruction_fallback():
     assert mw.task_instruction("drawer-open-v3") == "Open a drawer"
     assert mw.task_instruction("my-new-task-v3") == "My new task"
+
+
+@pytest.fixture(scope="module")
+def state_dataset(tmp_path_factory) -> Path:
+    """`--obs_type=state --demo_noise=[0.3,2.0]`: no camera, the env state, two noisy demos per group."""
+    return mw.generate(_cfg(tmp_path_factory.mktemp("mw_state") / "ds", obs_type="state", demo_noise=[0.3, 2.0]))
+
+
+def test_state_obs_records_the_env_state_and_no_image(state_dataset, dataset):
+    from lerobot_wcm.envs.metaworld import MetaWorldWCMEnv, dataset_features
+
+    features = json.loads((state_dataset / "meta/info.json").read_text())["features"]
+    assert IMAGE_KEY not in features and features[mw.ENV_STATE_KEY]["shape"] == [mw.ENV_STATE_DIM]
+    env_features = dataset_features(MetaWorldWCMEnv(obs_type="state"))  # what the state env's rollouts hold
+    assert {k: features[k]["shape"] for k in env_features} == {k: v["shape"] for k, v in env_features.items()}
+    # Rendering changes nothing in the dynamics: the pixel dataset's episodes of the same seed have the
+    # same states, actions and successes (the first 4 kinds come in the same order).
+    pixels, state = _episodes(_frames(dataset)), _episodes(_frames(state_dataset))
+    same = [i for i, ep in state.items() if _kind_name(ep) != "noisy"]
+    for i_px, i_st in zip(pixels, same, strict=True):
+        for key in ("observation.state", "action", SUCCESS_KEY):
+            np.testing.assert_array_equal(_col(pixels[i_px], key), _col(state[i_st], key))
+    # The env state is the current frame's objects and goal: the button moves only once pressed.
+    env_state = _col(next(iter(state.values())), mw.ENV_STATE_KEY)
+    assert env_state.shape[1] == 17 and np.isfinite(env_state).all()
+
+
+def _kind_name(ep: pd.DataFrame) -> str:
+    from lerobot_wcm.constants import ALL_EPISODE_KINDS
+
+    return ALL_EPISODE_KINDS[int(_col(ep, EPISODE_KIND_KEY)[0, 0])]
+
+
+def test_noisy_demos_start_where_their_success_does_and_are_deterministic(state_dataset, tmp_path):
+    episodes = _episodes(_frames(state_dataset))
+    by_kind: dict[str, list] = {}
+    for ep in episodes.values():
+        by_kind.setdefault(_kind_name(ep), []).append(ep)
+    assert {k: len(v) for k, v in by_kind.items()} == {"success": 2, "stall": 2, "near_success": 2, "random": 2, "noisy": 4}
+    successes = {int(_col(ep, RESET_ID_KEY)[0, 0]): ep for ep in by_kind["success"]}
+    for ep in by_kind["noisy"]:
+        clean = successes[int(_col(ep, RESET_ID_KEY)[0, 0])]  # the same reset state as a success
+        np.testing.assert_array_equal(_col(ep, "observation.state")[0], _col(clean, "observation.state")[0])
+        assert not np.array_equal(_col(ep, "action")[0], _col(clean, "action")[0])  # noise on the same observation
+    # Levels come in order (0.3, then 2.0) per group: the larger noise strays further from the
+    # scripted first action (from the same observation).
+    def stray(ep):
+        clean = successes[int(_col(ep, RESET_ID_KEY)[0, 0])]
+        return np.abs(_col(ep, "action")[0] - _col(clean, "action")[0]).mean()
+
+    assert np.mean([stray(ep) for ep in by_kind["noisy"][0::2]]) < np.mean([stray(ep) for ep in by_kind["noisy"][1::2]])
+    counts = json.loads((state_dataset / "meta/wcm_generation.json").read_text())["counts_per_task"][TASK]
+    assert counts["noisy"]["episodes"] == 4
+    again = mw.generate(_cfg(tmp_path / "again", obs_type="state", demo_noise=[0.3, 2.0]))
+    tables = [[pq.read_table(f) for f in sorted((root / "data").rglob("*.parquet"))] for root in (state_dataset, again)]
+    assert all(x.equals(y) for x, y in zip(*tables, strict=True))
+
+
+def test_bad_obs_type_and_demo_noise_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="--obs_type must be one of"):
+        mw.generate(_cfg(tmp_path / "a", obs_type="depth"))
+    with pytest.raises(ValueError, match="--demo_noise must list action-noise stds > 0"):
+        mw.generate(_cfg(tmp_path / "b", demo_noise=[0.5, -1.0]))
+    assert list(tmp_path.iterdir()) == []

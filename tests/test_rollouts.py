@@ -306,3 +306,44 @@ def test_bad_inputs_are_refused(policy, collected, tmp_path, no_simulation):
     with pytest.raises(FileNotFoundError, match=r"'outputs/no_such_policy' is neither a local policy folder"):
         rollouts.collect_rollouts(_cfg("outputs/no_such_policy", tmp_path / "e"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_state_rollouts_merge_into_a_state_buffer(tmp_path, monkeypatch):
+    """The off-policy benchmark's loop without rendering: a state-only ACT trained on a `--obs_type=state`
+    buffer with noisy demos collects `--obs_type=state` rollouts merged into it; a buffer at another fps,
+    or the pixel env, is refused before any step."""
+    gen = mw.generate(mw.MetaWorldGenConfig(output_dir=tmp_path / "gen", tasks=[TASK], episodes_per_kind=1,
+                                            max_steps=MAX_STEPS, obs_type="state", demo_noise=[1.0]))  # fmt: skip
+    out = tmp_path / "act"
+    run_lerobot_train(
+        out, 2, "--policy.type=act", "--dataset.repo_id=local/wcm_metaworld", f"--dataset.root={gen}",
+        "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1", "--policy.chunk_size=5", "--policy.n_action_steps=5", "--policy.use_vae=false",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--batch_size=2", "--wandb.enable=false",
+    )
+    state_policy = out / "checkpoints" / "last" / "pretrained_model"
+    merged = tmp_path / "merged"
+    cfg = dict(tasks=[TASK], episodes=2, max_steps=MAX_STEPS, obs_type="state", num_envs=2)
+    report = rollouts.collect_rollouts(rollouts.CollectRolloutsConfig(
+        policy=str(state_policy), output_dir=merged, merge_with=DatasetSource("local/wcm_metaworld", str(gen)), **cfg))
+    assert report["first_episode_index"] == 5 and _info(merged)["total_episodes"] == 7
+    frames = _frames(merged)
+    kinds = frames.groupby("episode_index")[EPISODE_KIND_KEY].first().map(lambda k: ALL_EPISODE_KINDS[int(k)])
+    assert kinds.tolist() == ["success", "stall", "near_success", "random", "noisy", ROLLOUT_KIND, ROLLOUT_KIND]
+    rolled = frames[frames["episode_index"] >= 5]
+    env_state = np.stack(rolled[mw.ENV_STATE_KEY].to_numpy())
+    assert env_state.shape[1] == mw.ENV_STATE_DIM and np.isfinite(env_state).all()
+    assert len(np.unique(env_state[:, 14:], axis=0)) == 2  # the goal: one per rollout's reset state
+
+    monkeypatch.setattr(rollouts, "_run_batch", lambda *a, **k: pytest.fail("simulated before refusing"))
+
+    def refuse(match: str, **kw) -> None:
+        with pytest.raises(ValueError, match=match):
+            rollouts.collect_rollouts(rollouts.CollectRolloutsConfig(
+                policy=str(state_policy), output_dir=tmp_path / "refused", **{**cfg, **kw}))
+        assert not (tmp_path / "refused").exists()
+
+    # A buffer mixing fps: 40 fps rollouts into the 20 fps buffer.
+    refuse(r"is at 20 fps; set --action_repeat=4", action_repeat=2, merge_with=DatasetSource("x", str(gen)))
+    # The pixel env does not give the environment state this policy reads.
+    refuse(r"observation\.environment_state.*--obs_type", obs_type="pixels_agent_pos")

@@ -65,7 +65,8 @@ class WCMConfig(RewardModelConfig):
     image_size: int | None = None
     # Camera keys to read; None means every visual feature of the dataset.
     image_features: list[str] | None = None
-    # Add `observation.state` (projected) to the frame latent when the dataset has it.
+    # Add `observation.state` (projected) to the frame latent when the dataset has it, and
+    # likewise `observation.environment_state` (objects, goal: LeRobot's FeatureType.ENV).
     use_state: bool = True
     # Camera key -> latent column, filled when training on a `lerobot-wcm cache-latents` copy
     # (the frozen tower's features are read instead of the images). Not set by hand.
@@ -135,6 +136,9 @@ class WCMConfig(RewardModelConfig):
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
             "STATE": NormalizationMode.MEAN_STD,
+            # observation.environment_state (FeatureType.ENV): NormalizerProcessorStep leaves a
+            # type missing from the map unnormalised, so it must be listed to be standardised.
+            "ENV": NormalizationMode.MEAN_STD,
             "ACTION": NormalizationMode.MEAN_STD,
         }
     )
@@ -238,9 +242,21 @@ class WCMConfig(RewardModelConfig):
         return key if wanted and key in self.input_features else None
 
     @property
+    def env_state_key(self) -> str | None:
+        """The environment state the critic projects into each frame latent, as it does the state.
+
+        Only when the dataset has it (so critics trained without it load unchanged) and not for a
+        VLA prefix, which reads only what its policy reads.
+        """
+        key = "observation.environment_state"
+        wanted = self.use_state and self.vision_encoder != "vla_prefix"
+        return key if wanted and key in self.input_features else None
+
+    @property
     def observation_keys(self) -> list[str]:
-        """Every per-frame input the critic reads: the cameras, then the state."""
-        return self.camera_keys + ([self.state_key] if self.state_key else [])
+        """Every per-frame input the critic reads: the cameras, then the state, then the env state."""
+        vectors = [k for k in (self.state_key, self.env_state_key) if k is not None]
+        return self.camera_keys + vectors
 
     @property
     def action_dim(self) -> int:
@@ -262,8 +278,11 @@ class WCMConfig(RewardModelConfig):
         )
 
     def validate_features(self) -> None:
-        if not self.camera_keys and self.state_key is None:
-            raise ValueError("WCM needs at least one camera (observation.images.*) or observation.state.")
+        if not self.camera_keys and self.state_key is None and self.env_state_key is None:
+            raise ValueError(
+                "WCM needs at least one camera (observation.images.*), observation.state or "
+                "observation.environment_state."
+            )
         missing = [k for k in self.camera_keys if k not in self.input_features]
         if missing:
             raise ValueError(

@@ -3,7 +3,8 @@
 Three kinds sit behind one interface (`forward(images [N, C, H, W] in [0, 1]) -> [N, dim]`): a
 small CNN or ViT trained from scratch, and any Hugging Face vision tower. The π0 / π0.5 / SmolVLA prefix
 (`lerobot_wcm.critic.vla_prefix`) reads a whole frame (cameras, instruction, state) at once.
-`ObservationEncoder` fuses the cameras (with a per-camera embedding) and adds the projected state.
+`ObservationEncoder` fuses the cameras (with a per-camera embedding) and adds the projected state
+and environment state; with no camera, the frame latent is the projected vectors alone.
 """
 
 from __future__ import annotations
@@ -148,7 +149,8 @@ def make_frame_encoder(config: WCMConfig, in_channels: int, image_size: int) -> 
 
 
 class ObservationEncoder(nn.Module):
-    """Encode every camera of a frame with one shared encoder, fuse them, add the state.
+    """Encode every camera of a frame with one shared encoder, fuse them, add the state and the
+    environment state (each through its own MLP).
 
     Fusion is attention pooling: a learned query attends over the camera tokens, each tagged with
     its own token embedding, so the critic knows which view a feature came from. (Summing
@@ -161,6 +163,7 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.camera_keys = config.camera_keys
         self.state_key = config.state_key
+        self.env_state_key = config.env_state_key
         self.latent_features = config.latent_features
         self.vla = config.vision_encoder == "vla_prefix"
         dim = config.dim_model
@@ -195,6 +198,10 @@ class ObservationEncoder(nn.Module):
         if self.state_key is not None and not self.vla:
             state_dim = config.input_features[self.state_key].shape[0]
             self.state_proj = nn.Sequential(nn.Linear(state_dim, dim), nn.GELU(), nn.Linear(dim, dim))
+        if self.env_state_key is not None:  # never set for a VLA prefix (see WCMConfig.env_state_key)
+            env_dim = config.input_features[self.env_state_key].shape[0]
+            # Its own MLP: objects and goal live on other scales and mean other things than the hand.
+            self.env_state_proj = nn.Sequential(nn.Linear(env_dim, dim), nn.GELU(), nn.Linear(dim, dim))
 
     def cached(self, batch: dict[str, Tensor]) -> bool:
         """Whether the batch holds a latent cache's features instead of the camera images."""
@@ -234,4 +241,15 @@ class ObservationEncoder(nn.Module):
             parts.append(fused.view(b, t, -1))
         if self.state_key is not None and not self.vla:
             parts.append(self.state_proj(batch[self.state_key]))
-        return parts[0] if len(parts) == 1 else parts[0] + parts[1]
+        if self.env_state_key is not None:
+            parts.append(self.env_state_proj(batch[self.env_state_key]))
+        if not parts:
+            raise ValueError(
+                "This critic reads no input: give it a camera, observation.state or observation.environment_state."
+            )
+        # Summed in a fixed order (camera, state, env state): the sum with one or two parts is the
+        # same float computation as before the env state existed.
+        latent = parts[0]
+        for part in parts[1:]:
+            latent = latent + part
+        return latent

@@ -93,7 +93,7 @@ def render_model_card(
         if config.text_encoder
         else f"learned per-task embedding ({len(config.tasks)} tasks)",
         cameras=", ".join(config.camera_keys) or "none",
-        state="observation.state" if config.state_key else "no",
+        state=", ".join(k for k in (config.state_key, config.env_state_key) if k) or "no",
         dim_model=config.dim_model,
         n_layers=config.n_layers,
         n_heads=config.n_heads,

@@ -55,8 +55,11 @@ def _mismatch(key: str, expected: tuple[int, ...], given: tuple[int, ...], kind:
             "These cached latents come from another tower: re-run `lerobot-wcm cache-latents` "
             "with the critic's encoder."
         )
-    else:
-        fix = "Give it the state vector of the dataset it was trained on (see the critic's `input_features`)."
+    else:  # a vector: observation.state or observation.environment_state
+        what = "environment-state" if key == "observation.environment_state" else "state"
+        fix = (
+            f"Give it the {what} vector of the dataset it was trained on (see the critic's `input_features`)."
+        )
     return f"{head} {fix}"
 
 
@@ -64,9 +67,9 @@ def check_frames(config: WCMConfig, key: str, x: Tensor, shape: Sequence[int] | 
     """One observation tensor [..., *frame shape] as the critic reads it, or a clear error.
 
     The trailing dims must equal the feature's shape in `config.input_features` ([C, H, W] for
-    a camera, [n] for the state); `shape` overrides it for a column the features do not list (a
-    cached-latent column: the tower's feature_dim). Images may be uint8 (0..255, divided by 255
-    here) or float in [0, 1]; any other scale is refused.
+    a camera, [n] for the state or environment state); `shape` overrides it for a column the
+    features do not list (a cached-latent column: the tower's feature_dim). Images may be uint8
+    (0..255, divided by 255 here) or float in [0, 1]; any other scale is refused.
     """
     from lerobot.configs import FeatureType
 

@@ -26,7 +26,8 @@ def make_wcm_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Normalise state and action with the dataset's stats (images stay in [0, 1]), move to device.
+    """Normalise state, environment state and action with the dataset's stats (images stay in
+    [0, 1]), move to device.
 
     The `return` column passes through as complementary data (see `lerobot_wcm.compat`).
     """

@@ -41,17 +41,15 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from lerobot_wcm.data.datagen import metaworld as mw
-from lerobot_wcm.data.datagen.common import Episode, episode_features
+from lerobot_wcm.data.datagen.common import Episode
+from lerobot_wcm.data.datagen.metaworld import ACTION_DIM, AGENT_POS_DIM, ENV_STATE_DIM, OBS_TYPES
 
-AGENT_POS_DIM, ENV_STATE_DIM, ACTION_DIM = 4, 17, 4
-OBS_TYPES = ("state", "pixels_agent_pos", "pixels_state")
 _DEMO_NOISE_STREAM = 4  # numpy seed-list tag of scripted_episodes' action noise (the generator uses 1-3)
 
 
 def split_obs(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(agent_pos [4], environment_state [17]) of MetaWorld's raw 39-D observation, current frame only."""
-    raw = np.asarray(raw, dtype=np.float32)
-    return mw.proprio(raw), np.concatenate([raw[AGENT_POS_DIM:18], raw[36:39]])
+    return mw.proprio(raw), mw.environment_state(raw)
 
 
 class MetaWorldWCMGymEnv(gym.Env):
@@ -235,8 +233,4 @@ def scripted_episodes(cfg: MetaWorldWCMEnv, seeds: list[int], noise: float = 0.0
 
 def dataset_features(cfg: MetaWorldWCMEnv) -> dict:
     """The LeRobotDataset features of :func:`scripted_episodes` (and of this env's rollouts)."""
-    cameras = {mw.image_key(cfg.camera): (cfg.image_size, cfg.image_size)} if cfg.obs_type != "state" else {}
-    features = episode_features(cameras, state_dim=AGENT_POS_DIM, action_dim=ACTION_DIM)
-    if cfg.obs_type != "pixels_agent_pos":
-        features["observation.environment_state"] = {"dtype": "float32", "shape": [ENV_STATE_DIM], "names": None}
-    return features
+    return mw.dataset_features(cfg.camera, cfg.image_size, cfg.obs_type)

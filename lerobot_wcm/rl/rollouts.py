@@ -7,7 +7,8 @@
 
 The rollout half of the off-policy loop (train critic -> label advantages -> update policy ->
 collect rollouts -> repeat). The episodes run in LeRobot's env factory: ``--env.type=metaworld_wcm``
-(`lerobot_wcm.envs.metaworld`) with ``obs_type=pixels_agent_pos``, ``--num_envs`` side by side in a
+(`lerobot_wcm.envs.metaworld`) with ``--obs_type`` (``pixels_agent_pos`` by default, or ``state``:
+hand and objects, no rendering), ``--num_envs`` side by side in a
 gymnasium vector env, observations and actions through the path ``lerobot-eval`` uses
 (`lerobot_wcm.envs.vector.Pipeline`). They are recorded exactly like the MetaWorld generator's
 (`lerobot_wcm.data.datagen.metaworld`): same env, camera, image flip, 4-D current-frame proprioception,
@@ -76,6 +77,7 @@ class CollectRolloutsConfig(HubFlags):
     # The sim flags below must match the policy's training data (the generator's defaults).
     image_size: int = _generator_default("image_size")
     camera: str = _generator_default("camera")
+    obs_type: str = _generator_default("obs_type")
     max_steps: int = _generator_default("max_steps")
     action_repeat: int = _generator_default("action_repeat")
     repo_id: str = "local/wcm_rollouts"
@@ -92,7 +94,7 @@ class CollectRolloutsConfig(HubFlags):
 
 def _sim_config(cfg: CollectRolloutsConfig) -> mw.MetaWorldGenConfig:
     """The generator config with the same sim settings, for its validation and fps."""
-    keys = ("tasks", "image_size", "camera", "seed", "max_steps", "action_repeat")
+    keys = ("tasks", "image_size", "camera", "obs_type", "seed", "max_steps", "action_repeat")
     return mw.MetaWorldGenConfig(output_dir=Path(), **{k: getattr(cfg, k) for k in keys})
 
 
@@ -111,19 +113,21 @@ def _validate(cfg: CollectRolloutsConfig) -> None:
         )
 
 
-def check_policy_fits_env(policy_config: Any, camera: str, image_size: int) -> None:
+def check_policy_fits_env(policy_config: Any, camera: str, image_size: int, obs_type: str = "pixels_agent_pos") -> None:
     """Raise if the policy reads inputs the env does not give, or gives other shapes than it expects."""
     from lerobot.envs.utils import env_to_policy_features
 
     from lerobot_wcm.envs.metaworld import MetaWorldWCMEnv
 
-    env = MetaWorldWCMEnv(obs_type="pixels_agent_pos", image_size=image_size, camera=camera)
+    env = MetaWorldWCMEnv(obs_type=obs_type, image_size=image_size, camera=camera)
     provided = {key: tuple(f.shape) for key, f in env_to_policy_features(env).items() if key != "action"}
     needed = {key: tuple(ft.shape) for key, ft in policy_config.input_features.items()}
     missing = sorted(set(needed) - set(provided))
     if missing:
         views = [k.removeprefix("observation.images.") for k in missing if k.startswith("observation.images.")]
         hint = f" Pass --camera={views[0]} if it was trained on that view." if views else ""
+        if any(not k.startswith("observation.images.") for k in missing):
+            hint += " Pass the --obs_type of its training data (state, pixels_agent_pos or pixels_state)."
         raise ValueError(
             f"The policy needs the input(s) {missing}, which the MetaWorld env does not provide "
             f"(it gives {sorted(provided)}).{hint}"
@@ -164,7 +168,7 @@ def env_config(cfg: CollectRolloutsConfig, task: str) -> Any:
     from lerobot_wcm.envs.metaworld import MetaWorldWCMEnv
 
     return MetaWorldWCMEnv(task=task, action_repeat=cfg.action_repeat, episode_length=cfg.max_steps,
-                           obs_type="pixels_agent_pos", image_size=cfg.image_size, camera=cfg.camera)  # fmt: skip
+                           obs_type=cfg.obs_type, image_size=cfg.image_size, camera=cfg.camera)  # fmt: skip
 
 
 def _policy_actor(policy: Any, pipe: Any) -> Callable[[dict, Any], np.ndarray]:
@@ -228,7 +232,10 @@ def _run_batch(vec: Any, obs: dict, actor: Callable, max_steps: int, camera: str
     for _ in range(max_steps):
         action = np.asarray(actor(obs, vec), dtype=np.float32)
         for i in np.flatnonzero(running):
-            out[i].images.append(obs["pixels"][camera][i])
+            if "pixels" in obs:
+                out[i].images.append(obs["pixels"][camera][i])
+            if "environment_state" in obs:
+                out[i].env_states.append(np.asarray(obs["environment_state"][i], dtype=np.float32))
             out[i].states.append(np.asarray(obs["agent_pos"][i], dtype=np.float32))
             out[i].actions.append(np.clip(action[i], -1.0, 1.0))
         action[~running] = np.nan
@@ -270,12 +277,12 @@ def _report(cfg: CollectRolloutsConfig, episodes: list[dict]) -> dict:
     }
 
 
-def _as_episodes(rollouts: Iterator, image_key: str, records: list[dict]) -> Iterator[Episode]:
+def _as_episodes(rollouts: Iterator, image_key: str, obs_type: str, records: list[dict]) -> Iterator[Episode]:
     """Dataset episodes from rollouts; appends each one's record to `records`."""
     for task, reset_id, rand_vec, ro in rollouts:
         record = {"task": task, "reset_id": reset_id, "rand_vec": rand_vec.tolist()}
         records.append({**record, "success": ro.success, "length": len(ro.actions)})
-        yield ro.to_episode(task, ROLLOUT_KIND, reset_id, image_key)
+        yield ro.to_episode(task, ROLLOUT_KIND, reset_id, image_key, obs_type)
 
 
 def _check_mergeable(cfg: CollectRolloutsConfig) -> tuple[Any, dict | None]:
@@ -293,13 +300,13 @@ def _check_mergeable(cfg: CollectRolloutsConfig) -> tuple[Any, dict | None]:
     def spec(features: dict) -> dict:
         return {k: (v["dtype"], tuple(v["shape"])) for k, v in features.items() if k not in DEFAULT_FEATURES}
 
-    theirs, ours = spec(meta.features), spec(mw.dataset_features(cfg.camera, cfg.image_size))
+    theirs, ours = spec(meta.features), spec(mw.dataset_features(cfg.camera, cfg.image_size, cfg.obs_type))
     differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
     if differ:
         raise ValueError(
             f"Cannot append rollouts to {meta.root}: features {differ} differ (dataset: "
             f"{ {k: theirs.get(k) for k in differ} }, rollouts: { {k: ours.get(k) for k in differ} }). Merge with "
-            "an unlabelled dataset of the same --camera and --image_size, and label returns after merging."
+            "an unlabelled dataset of the same --obs_type, --camera and --image_size, and label returns after merging."
         )
     if meta.fps != mw.fps(_sim_config(cfg)):
         raise ValueError(
@@ -309,7 +316,7 @@ def _check_mergeable(cfg: CollectRolloutsConfig) -> tuple[Any, dict | None]:
     # against the metadata the rollouts will have, built by LeRobot as write_dataset builds it.
     with tempfile.TemporaryDirectory() as tmp:
         rollout_meta = LeRobotDatasetMetadata.create(
-            repo_id=cfg.repo_id, fps=meta.fps, features=mw.dataset_features(cfg.camera, cfg.image_size),
+            repo_id=cfg.repo_id, fps=meta.fps, features=mw.dataset_features(cfg.camera, cfg.image_size, cfg.obs_type),
             root=Path(tmp) / "rollouts", use_videos=False,
         )  # fmt: skip
         a, b = meta.features, rollout_meta.features
@@ -375,11 +382,11 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
     elif cfg.merge_with is not None or cfg.push_to_hub:
         raise ValueError("--merge_with and --push_to_hub need an --output_dir for the dataset they write.")
     policy, pre, post = load_policy(cfg.policy, cfg.device)
-    check_policy_fits_env(policy.config, cfg.camera, cfg.image_size)
+    check_policy_fits_env(policy.config, cfg.camera, cfg.image_size, cfg.obs_type)
 
     records: list[dict] = []
     total = len(cfg.tasks) * cfg.episodes
-    episodes = _as_episodes(_rollouts(cfg, policy, pre, post), mw.image_key(cfg.camera), records)
+    episodes = _as_episodes(_rollouts(cfg, policy, pre, post), mw.image_key(cfg.camera), cfg.obs_type, records)
     if cfg.output_dir is None:
         with contextlib.closing(episodes):
             for _ in tqdm(episodes, total=total, desc="Rollouts", unit="ep"):
@@ -394,7 +401,7 @@ def collect_rollouts(cfg: CollectRolloutsConfig) -> dict:
         # name is the output's plus a suffix, so it can never be the output's own (review B3).
         part = work if previous is None else work.with_name(f"{work.name}.part")
         with contextlib.closing(episodes):
-            write_dataset(part, cfg.repo_id, fps, mw.dataset_features(cfg.camera, cfg.image_size), episodes, total, meta)
+            write_dataset(part, cfg.repo_id, fps, mw.dataset_features(cfg.camera, cfg.image_size, cfg.obs_type), episodes, total, meta)
         report = _report(cfg, records)
         if previous is not None:
             _merge(previous, part, work, cfg.repo_id)

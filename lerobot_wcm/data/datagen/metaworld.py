@@ -9,6 +9,16 @@ For every task, `episodes_per_kind` episodes of each kind in `EPISODE_KINDS` (DE
 - ``stall``: the scripted policy from the same reset state as a ``success`` episode (same
   ``reset_id``), frozen with a little jitter from a random step on.
 
+With ``demo_noise=[σ_1, ...]``, each group also holds one ``noisy`` episode per level: the scripted
+policy from the success's reset state with Gaussian action noise of std σ_j (action units, before
+clipping), so that a buffer holds demonstrations that succeed quickly, slowly, barely or not at all
+from the same start: the mixed-quality data a critic has to rank (the paper's SFT buffer).
+
+``obs_type`` is the ``--env.type=metaworld_wcm`` observation the dataset records: ``pixels_agent_pos``
+(the default: the camera image and the 4-D hand state), ``state`` (no rendering: the hand state and
+``observation.environment_state``, the objects' and goal's 17-D current-frame positions; about 20x
+cheaper to generate and to train on) or ``pixels_state`` (all three).
+
 The success column comes from the environment (``info["success"]``) only. An episode ends on its
 first success frame or after ``max_steps`` frames. ``near_success`` and ``stall`` attempts are first
 run without rendering (cheap) and re-drawn, up to a few times, while they would succeed; the chosen
@@ -47,13 +57,17 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_wcm.constants import EPISODE_KINDS
+from lerobot_wcm.constants import EPISODE_KINDS, NOISY_KIND
 from lerobot_wcm.data.datagen.common import Episode, episode_features, write_dataset
 from lerobot_wcm.data.hub import HubFlags, publish
 
 logger = logging.getLogger(__name__)
 
 CONTROL_HZ = 80  # MetaWorld's env.step rate
+# What a frame records (the observation types of --env.type=metaworld_wcm).
+OBS_TYPES = ("state", "pixels_agent_pos", "pixels_state")
+ENV_STATE_KEY = "observation.environment_state"
+AGENT_POS_DIM, ENV_STATE_DIM, ACTION_DIM = 4, 17, 4
 # Cameras of MetaWorld's shared scene (metaworld/assets/objects/assets/xyz_base.xml).
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
 # near_success / stall attempts drawn before giving up and keeping one that succeeds.
@@ -90,6 +104,10 @@ class MetaWorldGenConfig(HubFlags):
     image_size: int = 64
     # One of CAMERAS. corner2 is the view of LeRobot's MetaWorld env.
     camera: str = "corner2"
+    # One of OBS_TYPES: what each frame records (module docstring).
+    obs_type: str = "pixels_agent_pos"
+    # Action-noise stds of the `noisy` demonstrations: one episode per level and group (none by default).
+    demo_noise: list[float] = field(default_factory=list)
     seed: int = 0
     # Frames per episode at most; failures run to it. With action_repeat=4, scripted successes
     # take 14-30 frames on the default tasks.
@@ -113,21 +131,32 @@ class _Rollout:
     actions: list[np.ndarray]
     images: list[np.ndarray]
     successes: list[bool]
+    env_states: list[np.ndarray] = field(default_factory=list)
 
     @property
     def success(self) -> bool:
         return bool(self.successes) and self.successes[-1]
 
-    def to_episode(self, task: str, kind: str, reset_id: int, image_key: str) -> Episode:
+    def to_episode(self, task: str, kind: str, reset_id: int, image_key: str, obs_type: str = "pixels_agent_pos") -> Episode:
+        """The dataset episode, with the columns `obs_type` records."""
         return Episode(
             task=task_instruction(task),
             kind=kind,
             reset_id=reset_id,
-            images={image_key: np.stack(self.images)},
+            images={image_key: np.stack(self.images)} if has_pixels(obs_type) else {},
             state=np.stack(self.states),
             action=np.stack(self.actions),
             success=np.array(self.successes),
+            extra={ENV_STATE_KEY: np.stack(self.env_states)} if has_env_state(obs_type) else {},
         )
+
+
+def has_pixels(obs_type: str) -> bool:
+    return obs_type != "state"
+
+
+def has_env_state(obs_type: str) -> bool:
+    return obs_type != "pixels_agent_pos"
 
 
 def fps(cfg: MetaWorldGenConfig) -> int:
@@ -218,7 +247,13 @@ def _render(env: Any, camera: str) -> np.ndarray:
 def proprio(obs: np.ndarray) -> np.ndarray:
     """The recorded `observation.state`: hand xyz and gripper of the current frame."""
     # The 39-D observation repeats the previous frame at 18:36; keep only the current hand state.
-    return obs[:4].astype(np.float32)
+    return obs[:AGENT_POS_DIM].astype(np.float32)
+
+
+def environment_state(obs: np.ndarray) -> np.ndarray:
+    """The recorded `observation.environment_state`: objects (14-D) and goal (3-D) of the current frame."""
+    obs = np.asarray(obs, dtype=np.float32)
+    return np.concatenate([obs[AGENT_POS_DIM:18], obs[36:39]])
 
 
 def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: int, camera: str | None) -> _Rollout:
@@ -232,6 +267,7 @@ def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: in
         if image is not None:
             out.images.append(image)
         out.states.append(proprio(obs))
+        out.env_states.append(environment_state(obs))
         action = np.clip(actor(obs, image), -1.0, 1.0).astype(np.float32)
         for _ in range(repeat):
             obs, _, _, _, info = env.step(action)
@@ -249,6 +285,10 @@ def _rollout(env: Any, obs: np.ndarray, actor: Actor, max_steps: int, repeat: in
 
 def _scripted(policy: Any) -> Actor:
     return lambda obs, image: policy.get_action(obs)
+
+
+def _noisy(policy: Any, rng: np.random.Generator, noise: float) -> Actor:
+    return lambda obs, image: policy.get_action(obs) + noise * rng.normal(size=ACTION_DIM)
 
 
 def _near_success(policy: Any, rng: np.random.Generator, attempt: int) -> Actor:
@@ -310,6 +350,10 @@ def _validate(cfg: MetaWorldGenConfig) -> None:
         raise ValueError(f"Unknown MetaWorld task(s) {unknown}. Valid tasks: {', '.join(valid)}")
     if cfg.camera not in CAMERAS:
         raise ValueError(f"Unknown MetaWorld camera {cfg.camera!r}. Valid cameras: {', '.join(CAMERAS)}")
+    if cfg.obs_type not in OBS_TYPES:
+        raise ValueError(f"--obs_type must be one of {OBS_TYPES}, got {cfg.obs_type!r}")
+    if any(not (np.isfinite(s) and s > 0) for s in cfg.demo_noise):
+        raise ValueError(f"--demo_noise must list action-noise stds > 0 (e.g. '[0.3,0.6,1.0]'), got {cfg.demo_noise}")
     if (
         not cfg.tasks
         or cfg.episodes_per_kind < 1
@@ -352,7 +396,8 @@ def _episode(
         if not _rollout(env, _reset(env, rand_vec, control_steps), actor, cfg.max_steps, cfg.action_repeat, None).success:
             break
     actor = make_actor(np.random.default_rng([*seed, attempt]), attempt)
-    return _rollout(env, _reset(env, rand_vec, control_steps), actor, cfg.max_steps, cfg.action_repeat, cfg.camera)
+    camera = cfg.camera if has_pixels(cfg.obs_type) else None
+    return _rollout(env, _reset(env, rand_vec, control_steps), actor, cfg.max_steps, cfg.action_repeat, camera)
 
 
 # The env of the current task in this process. Only one is kept: closing an env whose GL
@@ -360,11 +405,12 @@ def _episode(
 _ENV: dict[tuple[str, str, int], Any] = {}
 
 
-def _get_env(task: str, camera: str, size: int) -> Any:
+def _get_env(task: str, camera: str, size: int, render: bool = True) -> Any:
     if (task, camera, size) not in _ENV:
         _close_envs()
         env = _ENV[(task, camera, size)] = _make_env(task, camera, size)
-        env.render()  # creates the GL context, and with the first one mujoco's atexit eglTerminate
+        if render:
+            env.render()  # creates the GL context, and with the first one mujoco's atexit eglTerminate
         # Close our contexts at exit before that eglTerminate runs (atexit is last in, first out).
         atexit.unregister(_close_envs)
         atexit.register(_close_envs)
@@ -388,7 +434,7 @@ def _generate_group(
     with warnings.catch_warnings():
         # The scripted policies warn on every step that their gains exceed the action range.
         warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
-        env = _get_env(task, cfg.camera, cfg.image_size)
+        env = _get_env(task, cfg.camera, cfg.image_size, render=has_pixels(cfg.obs_type))
         policy = getattr(policies, _policy_class_name(task))()
         rand_vecs = [
             _draw_reset(env, np.random.default_rng([cfg.seed, _RESET_STREAM, first_reset_id + i]))
@@ -397,10 +443,10 @@ def _generate_group(
 
         out = []
 
-        def run(kind: str, i: int, make_actor: Callable) -> _Rollout:
-            k = EPISODE_KINDS.index(kind)
+        def run(kind: str, i: int, make_actor: Callable, level: int | None = None) -> _Rollout:
+            k = (*EPISODE_KINDS, NOISY_KIND).index(kind)
             attempts = MAX_ATTEMPTS if kind in ("near_success", "stall") else 1
-            seed = [cfg.seed, _ACTOR_STREAM, first_reset_id + i, k]
+            seed = [cfg.seed, _ACTOR_STREAM, first_reset_id + i, k, *([] if level is None else [level])]
             ep = _episode(env, cfg, rand_vecs[i], make_actor, seed, attempts)
             out.append((kind, first_reset_id + i, rand_vecs[i].tolist(), ep))
             return ep
@@ -410,6 +456,8 @@ def _generate_group(
         run("stall", 0, lambda rng, attempt: _stall(policy, rng, n, cfg.stall_freeze_range))  # same reset state as the success
         run("near_success", 1, lambda rng, attempt: _near_success(policy, rng, attempt))
         run("random", 2, lambda rng, attempt: _random(rng))
+        for j, noise in enumerate(cfg.demo_noise):  # from the success's reset state, like the stall
+            run(NOISY_KIND, 0, lambda rng, attempt, noise=noise: _noisy(policy, rng, noise), level=j)
     return out
 
 
@@ -417,16 +465,26 @@ def image_key(camera: str) -> str:
     return f"observation.images.{camera}"
 
 
-def dataset_features(camera: str, image_size: int) -> dict:
-    """The features of a MetaWorld dataset (generated or rolled out): one camera, 4-D state and action."""
-    return episode_features({image_key(camera): (image_size, image_size)}, state_dim=4, action_dim=4)
+def kinds(cfg: MetaWorldGenConfig) -> tuple[str, ...]:
+    """The episode kinds each group writes."""
+    return (*EPISODE_KINDS, NOISY_KIND) if cfg.demo_noise else EPISODE_KINDS
+
+
+def dataset_features(camera: str, image_size: int, obs_type: str = "pixels_agent_pos") -> dict:
+    """The features of a MetaWorld dataset (generated or rolled out): one camera and/or the 17-D
+    environment state (by `obs_type`), the 4-D hand state and the 4-D action."""
+    cameras = {image_key(camera): (image_size, image_size)} if has_pixels(obs_type) else {}
+    features = episode_features(cameras, state_dim=AGENT_POS_DIM, action_dim=ACTION_DIM)
+    if has_env_state(obs_type):
+        features[ENV_STATE_KEY] = {"dtype": "float32", "shape": [ENV_STATE_DIM], "names": None}
+    return features
 
 
 def generate(cfg: MetaWorldGenConfig) -> Path:
     """Generate the episodes of `cfg` and write them atomically to `cfg.output_dir`; return it."""
     _validate(cfg)
-    features = dataset_features(cfg.camera, cfg.image_size)
-    total = len(cfg.tasks) * len(EPISODE_KINDS) * cfg.episodes_per_kind
+    features = dataset_features(cfg.camera, cfg.image_size, cfg.obs_type)
+    total = len(cfg.tasks) * (len(EPISODE_KINDS) + len(cfg.demo_noise)) * cfg.episodes_per_kind
     # _episodes() fills in the per-task counts and reset states while the episodes are written.
     meta = {
         "generator": "metaworld",
@@ -450,7 +508,7 @@ def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[E
         for t, task in enumerate(cfg.tasks)
         for i in range(cfg.episodes_per_kind)
     ]
-    counts = {t: {k: {"episodes": 0, "env_successes": 0} for k in EPISODE_KINDS} for t in cfg.tasks}
+    counts = {t: {k: {"episodes": 0, "env_successes": 0} for k in kinds(cfg)} for t in cfg.tasks}
     # The reset state of every reset_id, so that any episode can be replayed from its actions.
     resets: list[dict] = []
     meta.update(counts_per_task=counts, intended_success_failures=0, resets=resets)
@@ -458,12 +516,12 @@ def _episodes(cfg: MetaWorldGenConfig, image_key: str, meta: dict) -> Iterator[E
     try:
         for (_, task, _), group in zip(groups, results, strict=True):
             for kind, reset_id, rand_vec, ep in group:
-                if kind != "stall":  # a stall reuses its success's reset state
+                if kind not in ("stall", NOISY_KIND):  # these reuse their success's reset state
                     resets.append({"reset_id": reset_id, "task": task, "rand_vec": rand_vec})
                 counts[task][kind]["episodes"] += 1
                 counts[task][kind]["env_successes"] += int(ep.success)
                 meta["intended_success_failures"] += kind == "success" and not ep.success
-                yield ep.to_episode(task, kind, reset_id, image_key)
+                yield ep.to_episode(task, kind, reset_id, image_key, cfg.obs_type)
     finally:
         results.close()  # stops the workers early if writing failed
     if meta["intended_success_failures"]:
