@@ -25,12 +25,20 @@ For each task and seed (each gets its own buffer, critics and policies; ACT read
 4. **Evaluation** of every policy with LeRobot's own ``lerobot-eval`` (deterministic: ACT's mean
    chunk), ``--eval_episodes`` episodes from reset seeds that neither the buffer nor any rollout used.
 
-**The estimator is chosen on a development task only** (``--dev_task``, seed 0, never reported):
-N-step with N in {1, 5, 10}, Monte Carlo and GAE(λ=0.95), each with per-task or per-episode
-normalisation (``ESTIMATORS`` x ``NORMALIZATIONS``), with the WCM critic and AWR; the best is frozen
-for every critic, arm and reported task. The development run also labels the buffer with every critic
+**The estimator is chosen on a development task only** (``--dev_task``, seed 0, never reported),
+with the WCM critic and AWR, in two stages: N-step with N in {1, 5, 10}, Monte Carlo and GAE(λ=0.95),
+each with per-task or per-episode normalisation (``ESTIMATORS`` x ``NORMALIZATIONS``), at AWR's
+β = 1; then the AWR temperature β in ``BETAS`` with the best of those (a tie goes to the earlier
+entry: the simpler estimator, the larger β). The choice is frozen for every critic, arm and
+reported task. The development run also labels the buffer with every critic
 at N=10 (the estimator of the previous benchmark, where AWR with WCM scored 0 of 60) and plots the
-AWR weight along the successes by phase (``--phase_plot``).
+AWR weight along the successes by phase (the last two panels of ``--plot``).
+
+**Tasks** were chosen by ``--screen`` before any critic or arm ran: candidates in a fixed order (push,
+pick-place, sweep-into, coffee-push, basketball, hammer, assembly, soccer), kept while seed 0's SFT
+policy succeeds in [0.1, 0.9] of its 30 rollouts (room to improve, and to fail); the first kept is
+the development task, the next three are reported. On drawer-open and button-press (the previous
+benchmark's and the on-policy one's tasks) this SFT policy already succeeds in every rollout.
 
 Every step is resumable (finished steps are kept under ``--out_dir``; a cell's result file marks it
 done) and ``--json`` is rewritten as each cell finishes, with every seed's per-episode successes. The
@@ -69,7 +77,12 @@ ACT_FLAGS = [
     "--policy.chunk_size=10", "--policy.n_action_steps=5", "--policy.optimizer_lr=3e-4",
     "--policy.optimizer_lr_backbone=3e-4", "--policy.dropout=0.0",
 ]
-AWR = ["--sample_weighting.type=awr", "--sample_weighting.extra_params={beta: 1.0, w_max: 20.0}"]
+BETAS = (1.0, 0.3, 0.1)  # AWR's temperature on standardised advantages (w = min(exp(Â/β), 20))
+
+
+def awr_flags(beta: float) -> list[str]:
+    return ["--sample_weighting.type=awr", f"--sample_weighting.extra_params={{beta: {beta}, w_max: 20.0}}"]
+
 # collect-rollouts --seed of each rollout set, and lerobot-eval's reset seeds: disjoint streams.
 SFT_ROLLOUT_SEED, ROUND_ROLLOUT_SEED, EVAL_SEED = 100, 200, 30_000_000
 PRESETS = {
@@ -177,8 +190,8 @@ class Cell:
                  f"--seed={EVAL_SEED + 1000 * self.seed}", f"--output_dir={out}"], self.log(out.name))  # fmt: skip
         return [bool(s) for s in json.loads(info.read_text())["per_task"][0]["metrics"]["successes"]]
 
-    def arm(self, arm: str, buffer: Path, estimator: tuple[str, str], tag: str) -> Path:
-        """Train `arm` on `buffer` (unlabelled); returns the policy."""
+    def arm(self, arm: str, buffer: Path, choice: dict, tag: str) -> Path:
+        """Train `arm` on `buffer` (unlabelled) with the frozen `choice` (estimator, normalize, beta)."""
         returns = self.returns(buffer)
         if arm == "bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
@@ -186,9 +199,9 @@ class Cell:
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={episodes_flag(returns)}"],
                                      "weighted_act")  # fmt: skip
         method, critic_name = arm.split("_", 1)
-        adv = self.advantages(self.critic(critic_name, returns, tag), returns, *estimator)
+        adv = self.advantages(self.critic(critic_name, returns, tag), returns, choice["estimator"], choice["normalize"])
         if method == "awr":
-            return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", AWR, "weighted_act")
+            return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", awr_flags(choice["beta"]), "weighted_act")
         return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", ["--policy.indicator_dropout=0.3"], "recap_act")
 
 
@@ -212,10 +225,10 @@ def prepare(cell: Cell, arms: list[str]) -> None:
         cell.critic(name, returns, "r1")
     for arm in ("bc", "filtered_bc"):
         if arm in arms:
-            cell.evaluate(cell.arm(arm, cell.buffer(), ("n10", "per_task"), "r1"), f"{arm}_r1")
+            cell.evaluate(cell.arm(arm, cell.buffer(), {}, "r1"), f"{arm}_r1")
 
 
-def run_round(cell: Cell, arms: list[str], r: int, estimator: tuple[str, str]) -> dict[str, list[bool]]:
+def run_round(cell: Cell, arms: list[str], r: int, choice: dict) -> dict[str, list[bool]]:
     """Round `r` of every arm (round r > 1 needs round r - 1's policies); returns {arm: per-episode successes}."""
     result_file = cell.root / f"result_r{r}.json"
     if result_file.is_file():
@@ -228,14 +241,14 @@ def run_round(cell: Cell, arms: list[str], r: int, estimator: tuple[str, str]) -
             before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
             cell.collect(previous, before, buffer, cell.cfg["round_rollouts"], ROUND_ROLLOUT_SEED + 10 * r + cell.seed,
                          f"rollouts_r{r}_{arm}")  # fmt: skip
-        out[arm] = cell.evaluate(cell.arm(arm, buffer, estimator, f"r{r}"), f"{arm}_r{r}")
+        out[arm] = cell.evaluate(cell.arm(arm, buffer, choice, f"r{r}"), f"{arm}_r{r}")
         say(f"{cell.task} seed {cell.seed} round {r} {arm:<20} success {np.mean(out[arm]):.2f}")
     write_json_atomic(result_file, out)
     return out
 
 
 def select_estimator(cell: Cell) -> dict:
-    """The development run: every (estimator, normalisation) with WCM + AWR; returns its record."""
+    """The development run (module docstring); returns its record, with the frozen `choice`."""
     record_file = cell.root / "selection.json"
     if record_file.is_file():
         return json.loads(record_file.read_text())
@@ -243,17 +256,23 @@ def select_estimator(cell: Cell) -> dict:
     critics = {name: cell.critic(name, returns, "r1") for name in CRITICS}
     for critic in critics.values():  # the previous benchmark's estimator, for the phase analysis
         cell.advantages(critic, returns, "n10", "per_task")
-    scores = {}
-    for est in ESTIMATORS:
-        for norm in NORMALIZATIONS:
-            adv = cell.advantages(critics["wcm"], returns, est, norm)
-            policy = cell.train_policy(f"dev_awr_wcm_{est}_{norm}", adv, "local/advantages", AWR, "weighted_act")
-            scores[f"{est}/{norm}"] = cell.evaluate(policy, f"dev_awr_wcm_{est}_{norm}")
-            say(f"dev {cell.task}: AWR-WCM with {est}/{norm}: success {np.mean(scores[f'{est}/{norm}']):.2f}")
-    # The first best in the grid's order (simplest first) wins a tie.
-    best = max(scores, key=lambda k: np.mean(scores[k]))
-    record = {"task": cell.task, "seed": cell.seed, "scores": {k: {"success_rate": float(np.mean(v)), "successes": v}
-              for k, v in scores.items()}, "chosen": best}  # fmt: skip
+
+    def score(est: str, norm: str, beta: float) -> list[bool]:
+        name = f"dev_awr_wcm_{est}_{norm}" + ("" if beta == 1.0 else f"_beta{beta}")
+        adv = cell.advantages(critics["wcm"], returns, est, norm)
+        out = cell.evaluate(cell.train_policy(name, adv, "local/advantages", awr_flags(beta), "weighted_act"), name)
+        say(f"dev {cell.task}: AWR-WCM with {est}/{norm}, beta {beta}: success {np.mean(out):.2f}")
+        return out
+
+    # max() keeps the first of equal scores: the grid's order puts the simpler choice first.
+    stage1 = {f"{est}/{norm}": score(est, norm, 1.0) for est in ESTIMATORS for norm in NORMALIZATIONS}
+    est, norm = max(stage1, key=lambda k: np.mean(stage1[k])).split("/")
+    stage2 = {str(beta): stage1[f"{est}/{norm}"] if beta == 1.0 else score(est, norm, beta) for beta in BETAS}
+    beta = float(max(stage2, key=lambda k: np.mean(stage2[k])))
+    record = {"task": cell.task, "seed": cell.seed,
+              "stage1_estimators_at_beta1": {k: {"success_rate": float(np.mean(v)), "successes": v} for k, v in stage1.items()},
+              "stage2_betas": {k: {"success_rate": float(np.mean(v)), "successes": v} for k, v in stage2.items()},
+              "choice": {"estimator": est, "normalize": norm, "beta": beta}}  # fmt: skip
     write_json_atomic(record_file, record)
     return record
 
@@ -280,6 +299,14 @@ def phase_weights(adv_root: Path, bins: int = 4) -> dict:
     by_phase = wins.groupby("phase")[["adv", "weight"]].mean()
     return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
             "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum())}  # fmt: skip
+
+
+def screen(cell: Cell) -> dict:
+    """A task's round-0 buffer (seed 0): its scripted successes and the SFT policy's success rate."""
+    record = json.loads((cell.buffer() / "meta" / "wcm_rollouts.json").read_text())
+    generated = json.loads((cell.root / "data" / "generated" / "meta" / "wcm_generation.json").read_text())["counts"]
+    return {"task": cell.task, "sft_success": record["success_rate"],
+            "generated_successes": {k: f"{v['env_successes']}/{v['episodes']}" for k, v in generated.items()}}  # fmt: skip
 
 
 def report(results: dict, arms: list[str]) -> dict:
@@ -334,13 +361,15 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--plot", type=Path)
     parser.add_argument("--out_dir", type=Path, default=Path("outputs/offpolicy_v2"))
-    parser.add_argument("--tasks", nargs="+", default=["button-press-v3", "handle-press-v3", "door-open-v3"])
-    parser.add_argument("--dev_task", default="drawer-open-v3")
+    parser.add_argument("--tasks", nargs="+", default=["pick-place-v3", "sweep-into-v3", "coffee-push-v3"])
+    parser.add_argument("--dev_task", default="push-v3")
     parser.add_argument("--arms", nargs="+", default=DEFAULT_ARMS, choices=ALL_ARMS)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--seeds", type=int, nargs="+")
-    parser.add_argument("--estimator", help="skip the development run: EST/NORM, e.g. n10/per_task")
+    parser.add_argument("--choice", help="skip the development run: EST/NORM/BETA, e.g. n10/per_task/1.0")
     parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
+    parser.add_argument("--screen", nargs="+", metavar="TASK",
+                        help="only build seed 0's round-0 buffer of these tasks and print its SFT policy's success")
     args = parser.parse_args()
     if args.dev_task in args.tasks:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
@@ -348,7 +377,15 @@ def main() -> None:
     out = args.out_dir / ("quick" if args.quick else "full")
     start = time.perf_counter()
     results: dict[str, dict[str, dict]] = {task: {} for task in args.tasks}
-    dev = Cell(args.dev_task, 0, cfg, out / "dev" / args.dev_task)
+    dev = Cell(args.dev_task, 0, cfg, out / args.dev_task / "seed0")
+    if args.screen:
+        with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
+            rows = list(pool.map(lambda t: screen(Cell(t, 0, cfg, out / t / "seed0")), args.screen))
+        for row in rows:
+            say(json.dumps(row))
+        if args.json:
+            write_json_atomic(args.json, {"rule": "kept while seed 0's SFT success is in [0.1, 0.9]", "tasks": rows})
+        return
 
     def write() -> None:
         table = report(results, args.arms)
@@ -368,8 +405,9 @@ def main() -> None:
 
     lock = threading.Lock()
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
-        if args.estimator:
-            chosen = pool.submit(lambda: {"chosen": args.estimator})
+        if args.choice:
+            est, norm, beta = args.choice.split("/")
+            chosen = pool.submit(lambda: {"choice": {"estimator": est, "normalize": norm, "beta": float(beta)}})
         else:
             chosen = pool.submit(select_estimator, dev)  # first, so that no cell waits on a queued job
 
@@ -377,15 +415,16 @@ def main() -> None:
             if before is not None:
                 before.result()  # round r - 1 of this cell
             cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
-            if r == 1:
-                prepare(cell, args.arms)
-            est, norm = chosen.result()["chosen"].split("/")
-            res = run_round(cell, args.arms, r, (est, norm))
+            res = run_round(cell, args.arms, r, chosen.result()["choice"])
             with lock:
                 results[task].setdefault(str(seed), {})[str(r)] = res
                 write()
 
-        # Round 1 of every cell is queued before any round 2: the whole round-1 table comes first.
+        # While the development run goes on, the other worker prepares the first seed's cells (the
+        # steps that need no estimator); then round 1 of every cell, before any round 2, so that the
+        # whole round-1 table comes first.
+        for t in args.tasks:
+            pool.submit(prepare, Cell(t, cfg["seeds"][0], cfg, out / t / f"seed{cfg['seeds'][0]}"), args.arms)
         jobs: dict[tuple, object] = {}
         for r in range(1, args.rounds + 1):
             for s in cfg["seeds"]:
