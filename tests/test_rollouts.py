@@ -323,7 +323,7 @@ def test_state_rollouts_merge_into_a_state_buffer(tmp_path, monkeypatch):
     )
     state_policy = out / "checkpoints" / "last" / "pretrained_model"
     merged = tmp_path / "merged"
-    cfg = dict(tasks=[TASK], episodes=2, max_steps=MAX_STEPS, obs_type="state", num_envs=2)
+    cfg = {"tasks": [TASK], "episodes": 2, "max_steps": MAX_STEPS, "obs_type": "state", "num_envs": 2}
     report = rollouts.collect_rollouts(rollouts.CollectRolloutsConfig(
         policy=str(state_policy), output_dir=merged, merge_with=DatasetSource("local/wcm_metaworld", str(gen)), **cfg))
     assert report["first_episode_index"] == 5 and _info(merged)["total_episodes"] == 7
