@@ -68,9 +68,9 @@ class MetaWorldWCMGymEnv(gym.Env):
         self._env = mw._make_env(task, camera, image_size)
         box = functools.partial(spaces.Box, -np.inf, np.inf, dtype=np.float32)
         obs: dict[str, spaces.Space] = {"agent_pos": box(shape=(AGENT_POS_DIM,))}
-        if obs_type != "pixels_agent_pos":
+        if mw.has_env_state(obs_type):
             obs["environment_state"] = box(shape=(ENV_STATE_DIM,))
-        if obs_type != "state":
+        if mw.has_pixels(obs_type):
             obs["pixels"] = spaces.Dict({camera: spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)})
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -83,9 +83,9 @@ class MetaWorldWCMGymEnv(gym.Env):
     def _obs(self) -> dict[str, np.ndarray]:
         agent_pos, env_state = split_obs(self.raw_obs)
         out: dict[str, Any] = {"agent_pos": agent_pos}
-        if self.obs_type != "pixels_agent_pos":
+        if mw.has_env_state(self.obs_type):
             out["environment_state"] = env_state
-        if self.obs_type != "state":
+        if mw.has_pixels(self.obs_type):
             out["pixels"] = {self.camera: mw._render(self._env, self.camera)}
         return out
 
@@ -159,9 +159,9 @@ class MetaWorldWCMEnv(EnvConfig):
             "action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,)),
             "agent_pos": PolicyFeature(FeatureType.STATE, (AGENT_POS_DIM,)),
         }
-        if self.obs_type != "pixels_agent_pos":
+        if mw.has_env_state(self.obs_type):
             self.features["environment_state"] = PolicyFeature(FeatureType.ENV, (ENV_STATE_DIM,))
-        if self.obs_type != "state":
+        if mw.has_pixels(self.obs_type):
             pixels = f"pixels/{self.camera}"
             self.features[pixels] = PolicyFeature(FeatureType.VISUAL, (self.image_size, self.image_size, 3))
             self.features_map[pixels] = mw.image_key(self.camera)
