@@ -41,7 +41,12 @@ the development task, the next three are reported. On drawer-open and button-pre
 benchmark's and the on-policy one's tasks) this SFT policy already succeeds in every rollout.
 
 Every step is resumable (finished steps are kept under ``--out_dir``; a cell's result file marks it
-done) and ``--json`` is rewritten as each cell finishes, with every seed's per-episode successes. The
+done) and ``--json`` is rewritten as each cell-round finishes, with every seed's per-episode successes.
+The ``--json`` of an earlier run with the same settings is also a resume point when its ``--out_dir``
+is gone (another machine, a fresh checkout): its recorded rounds and development selection are not
+run again, and a round whose predecessor's policies are missing trains them again first (the same
+commands and seeds). Cells run whole, all rounds in one job, so a stopped run loses only its
+unfinished cell-rounds. The
 report gives per task and arm the mean and sample std (ddof=1) over seeds and a 95% Wilson interval
 over all evaluation episodes. ``--jobs 2`` runs two cells side by side (one per core).
 """
@@ -58,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_wcm.experiment import ABLATIONS, bin_path, run, success_summary, write_json_atomic
+from lerobot_wcm.experiment import ABLATIONS, bin_path, episodes_flag, run, success_summary, write_json_atomic
 
 CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["history_lambda0"], "wcm": ABLATIONS["wcm"]}
 CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "--reward_model.n_heads=4",
@@ -129,7 +134,7 @@ class Cell:
                  f"--tasks=[{self.task}]", f"--episodes_per_kind={self.cfg['episodes_per_kind']}", "--obs_type=state",
                  f"--demo_noise=[{noise}]", f"--seed={self.seed}", f"--max_steps={EPISODE_LENGTH}"], self.log("make_dataset"))
         if not done(merged):
-            sft = self.train_policy("sft", gen, "local/gen", [f"--dataset.episodes={episodes_flag(gen)}"], "weighted_act")
+            sft = self.train_policy("sft", gen, "local/gen", [f"--dataset.episodes={successes_flag(gen)}"], "weighted_act")
             self.collect(sft, gen, merged, self.cfg["sft_rollouts"], SFT_ROLLOUT_SEED + self.seed, "sft_rollouts")
         return merged
 
@@ -196,7 +201,7 @@ class Cell:
         if arm == "bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
         if arm == "filtered_bc":
-            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={episodes_flag(returns)}"],
+            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={successes_flag(returns)}"],
                                      "weighted_act")  # fmt: skip
         method, critic_name = arm.split("_", 1)
         adv = self.advantages(self.critic(critic_name, returns, tag), returns, choice["estimator"], choice["normalize"])
@@ -205,11 +210,11 @@ class Cell:
         return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", ["--policy.indicator_dropout=0.3"], "recap_act")
 
 
-def episodes_flag(root: Path) -> str:
+def successes_flag(root: Path) -> str:
     """`--dataset.episodes` value: the buffer's success episodes (filtered BC)."""
     from lerobot_wcm.data.label_returns import success_episodes
 
-    return json.dumps(success_episodes(root)).replace(" ", "")
+    return episodes_flag(success_episodes(root))
 
 
 def say(text: str) -> None:
@@ -237,14 +242,36 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict) -> dict[str, li
     for arm in arms:
         buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
         if r > 1:  # the previous round's policy collects rollouts into the previous round's buffer
-            previous = cell.root / f"policy_{arm}_r{r - 1}" / "checkpoints" / "last" / "pretrained_model"
             before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
+            # Trained again (the same command, seeds and data) when its round's result came from
+            # an earlier session's --json and its outputs are gone.
+            previous = cell.arm(arm, before, choice, f"r{r - 1}")
             cell.collect(previous, before, buffer, cell.cfg["round_rollouts"], ROUND_ROLLOUT_SEED + 10 * r + cell.seed,
                          f"rollouts_r{r}_{arm}")  # fmt: skip
         out[arm] = cell.evaluate(cell.arm(arm, buffer, choice, f"r{r}"), f"{arm}_r{r}")
         say(f"{cell.task} seed {cell.seed} round {r} {arm:<20} success {np.mean(out[arm]):.2f}")
     write_json_atomic(result_file, out)
     return out
+
+
+def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
+    """Mark what an earlier session's ``--json`` holds as done (its ``--out_dir`` may be gone): each
+    cell-round's result file and the development run's selection, so that neither runs again."""
+    if not previous:
+        return
+    if previous["settings"] != settings:
+        raise SystemExit(
+            f"The --json file holds a run with other settings ({previous['settings']}); pass another --json "
+            "to start afresh, or the same flags to resume it."
+        )
+    for task, seeds in previous["per_episode"].items():
+        for seed, rounds in seeds.items():
+            for r, result in rounds.items():
+                result_file = out / task / f"seed{seed}" / f"result_r{r}.json"
+                if not result_file.is_file():
+                    write_json_atomic(result_file, result)
+    if previous["selection"] is not None and not (dev.root / "selection.json").is_file():
+        write_json_atomic(dev.root / "selection.json", previous["selection"])
 
 
 def select_estimator(cell: Cell) -> dict:
@@ -387,17 +414,20 @@ def main() -> None:
             write_json_atomic(args.json, {"rule": "kept while seed 0's SFT success is in [0.1, 0.9]", "tasks": rows})
         return
 
+    settings = {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks, "dev_task": args.dev_task}
+    previous = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
+    restore(previous, settings, out, dev)
+
     def write() -> None:
         table = report(results, args.arms)
-        phases = {}
+        phases = dict(previous.get("phases_dev_n10", {}))  # kept when the development run's outputs are gone
         for name in CRITICS:
             adv = dev.root / f"adv_critic_{name}_r1_n10_per_task"
             if done(adv):
                 phases[name] = phase_weights(adv)
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
-        payload = {"settings": {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks,
-                                "dev_task": args.dev_task},
-                   "selection": selection, "phases_dev_n10": phases, "table": table, "per_episode": results}  # fmt: skip
+        payload = {"settings": settings, "selection": selection, "phases_dev_n10": phases, "table": table,
+                   "per_episode": results}  # fmt: skip
         if args.json:
             write_json_atomic(args.json, payload)
         if args.plot and table:
@@ -411,29 +441,35 @@ def main() -> None:
         else:
             chosen = pool.submit(select_estimator, dev)  # first, so that no cell waits on a queued job
 
-        def cell_job(task: str, seed: int, r: int, before) -> None:
-            if before is not None:
-                before.result()  # round r - 1 of this cell
+        def cell_job(task: str, seed: int) -> None:
             cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
-            res = run_round(cell, args.arms, r, chosen.result()["choice"])
-            with lock:
-                results[task].setdefault(str(seed), {})[str(r)] = res
-                write()
+            for r in range(1, args.rounds + 1):
+                res = run_round(cell, args.arms, r, chosen.result()["choice"])
+                with lock:
+                    results[task].setdefault(str(seed), {})[str(r)] = res
+                    write()
 
-        # While the development run goes on, the other worker prepares the first seed's cells (the
-        # steps that need no estimator); then round 1 of every cell, before any round 2, so that the
-        # whole round-1 table comes first.
-        for t in args.tasks:
-            pool.submit(prepare, Cell(t, cfg["seeds"][0], cfg, out / t / f"seed{cfg['seeds'][0]}"), args.arms)
-        jobs: dict[tuple, object] = {}
-        for r in range(1, args.rounds + 1):
-            for s in cfg["seeds"]:
-                for t in args.tasks:
-                    jobs[t, s, r] = pool.submit(cell_job, t, s, r, jobs.get((t, s, r - 1)))
+        # Cell by cell, all rounds of a cell in one job: a session that ends loses only its
+        # unfinished cells, and a cell's round r + 1 finds round r's policies still on disk. Cells
+        # whose rounds are all in --json come first (they cost nothing), then the fresh ones, then
+        # those with only some rounds recorded (their earlier policies must be trained again).
+        recorded = previous.get("per_episode", {})
+
+        def order(cell: tuple[int, str]) -> int:
+            n = len(recorded.get(cell[1], {}).get(str(cell[0]), {}))
+            return 0 if n == args.rounds else 1 if n == 0 else 2
+
+        cells = sorted(((s, t) for s in cfg["seeds"] for t in args.tasks), key=order)
+        if not (dev.root / "selection.json").is_file() and not args.choice:
+            # While the development run goes on, the other worker prepares the first fresh cell
+            # (the steps that need no estimator).
+            s, t = next(((s, t) for s, t in cells if order((s, t)) == 1), cells[0])
+            pool.submit(prepare, Cell(t, s, cfg, out / t / f"seed{s}"), args.arms)
+        jobs = [pool.submit(cell_job, t, s) for s, t in cells]
         chosen.result()
         with lock:
             write()
-        for j in jobs.values():
+        for j in jobs:
             j.result()
     table = report(results, args.arms)
     print(f"\nSuccess ({cfg['eval_episodes']} lerobot-eval episodes per seed; mean ± sample std over seeds [95% Wilson]):")

@@ -105,7 +105,8 @@ def episode_reset_ids(root: Path) -> dict[int, int]:
     return {int(e): int(r) for e, r in zip(ep, reset, strict=True)}
 
 
-def _episodes_flag(episodes: list[int]) -> str:
+def episodes_flag(episodes: list[int]) -> str:
+    """A `--dataset.episodes` / `--episodes` value: the list as compact JSON (draccus reads it so)."""
     return json.dumps(episodes).replace(" ", "")
 
 
@@ -127,7 +128,7 @@ def train_critic(
             "--reward_model.type=wcm",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={dataset}",
-            *([f"--dataset.episodes={_episodes_flag(episodes)}"] if episodes is not None else []),
+            *([f"--dataset.episodes={episodes_flag(episodes)}"] if episodes is not None else []),
             "--reward_model.text_encoder=null",
             "--reward_model.device=cpu",
             "--reward_model.optimizer_lr=1e-3",
@@ -157,7 +158,7 @@ def eval_critic(
             f"--critic={critic}",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={dataset}",
-            f"--episodes={_episodes_flag(episodes)}",
+            f"--episodes={episodes_flag(episodes)}",
             f"--output_dir={output_dir}",
             f"--videos={videos}",
         ],

@@ -116,6 +116,26 @@ def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
     assert offpolicy.DEFAULT_ARMS == [a for a in offpolicy.ALL_ARMS if a != "recap_lambda0"]
 
 
+def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(tmp_path):
+    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
+    offpolicy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(offpolicy)
+    settings = {"seeds": [0, 1], "tasks": ["a"]}
+    selection = {"choice": {"estimator": "mc", "normalize": "per_task", "beta": 1.0}}
+    previous = {"settings": settings, "selection": selection, "per_episode": {"a": {"1": {"1": {"bc": [True, False]}}}}}
+    dev = offpolicy.Cell("dev", 0, {}, tmp_path / "dev" / "seed0")
+    offpolicy.restore(previous, settings, tmp_path, dev)
+    # The recorded round is done (run_round returns it without running anything), the selection too.
+    cell = offpolicy.Cell("a", 1, {}, tmp_path / "a" / "seed1")
+    assert offpolicy.run_round(cell, ["bc"], 1, selection["choice"]) == {"bc": [True, False]}
+    assert offpolicy.select_estimator(dev) == selection
+    # A recorded result file is never overwritten, and other settings are refused, not merged.
+    offpolicy.restore({**previous, "per_episode": {"a": {"1": {"1": {"bc": [False]}}}}}, settings, tmp_path, dev)
+    assert offpolicy.run_round(cell, ["bc"], 1, selection["choice"]) == {"bc": [True, False]}
+    with pytest.raises(SystemExit, match="other settings"):
+        offpolicy.restore(previous, {**settings, "seeds": [0]}, tmp_path, dev)
+
+
 def test_write_json_atomic_replaces_whole_files_only(tmp_path):
     from lerobot_wcm.experiment import write_json_atomic
 

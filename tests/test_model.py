@@ -9,6 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_wcm.critic.configuration_wcm import WCMConfig
 from lerobot_wcm.critic.modeling_wcm import WCMRewardModel
 from lerobot_wcm.critic.sigreg import SIGReg
+from lerobot_wcm.critic.streaming import StreamingCritic
 from lerobot_wcm.data.returns import ReturnDefinition
 
 TASKS = ["reach the red target", "reach the blue target"]
@@ -194,6 +195,10 @@ def test_clip_text_encoder_conditions_on_the_instruction_and_caches_it(tiny_clip
     assert not torch.allclose(v1, v2)
     critic.compute_reward(same)
     assert len(calls) == 2  # one text-encoder call per new instruction, none for a cached one
+    # Every other path reuses the cache too: a training step and a streaming step.
+    critic.train().forward(same)[0].backward()
+    StreamingCritic(critic, num_envs=4).step({key: same[key][:, -1] for key in critic.config.observation_keys}, TASKS[1])
+    assert len(calls) == 2
     assert not any(p.requires_grad for p in critic.model.language.text_model.parameters())
 
 

@@ -72,6 +72,9 @@ AGENT_POS_DIM, ENV_STATE_DIM, ACTION_DIM = 4, 17, 4
 CAMERAS = ("corner", "corner2", "corner3", "topview", "behindGripper", "gripperPOV")
 # near_success / stall attempts drawn before giving up and keeping one that succeeds.
 MAX_ATTEMPTS = 5
+# Every kind the generator writes, in the order that gives each its index in the actor seeds
+# (fixed: appending keeps the seeds, hence the episodes, of datasets made before).
+GENERATED_KINDS = (*EPISODE_KINDS, NOISY_KIND)
 # near_success: distance (m) by which the object and goal positions the policy reads are shifted.
 # Below ~4 cm the scripted policies still succeed most of the time; above ~10 cm the hand no
 # longer gets near the object. Each redraw widens the range by half (large buttons, handles and
@@ -444,7 +447,7 @@ def _generate_group(
         out = []
 
         def run(kind: str, i: int, make_actor: Callable, level: int | None = None) -> _Rollout:
-            k = (*EPISODE_KINDS, NOISY_KIND).index(kind)
+            k = GENERATED_KINDS.index(kind)
             attempts = MAX_ATTEMPTS if kind in ("near_success", "stall") else 1
             seed = [cfg.seed, _ACTOR_STREAM, first_reset_id + i, k, *([] if level is None else [level])]
             ep = _episode(env, cfg, rand_vecs[i], make_actor, seed, attempts)
@@ -467,7 +470,7 @@ def image_key(camera: str) -> str:
 
 def kinds(cfg: MetaWorldGenConfig) -> tuple[str, ...]:
     """The episode kinds each group writes."""
-    return (*EPISODE_KINDS, NOISY_KIND) if cfg.demo_noise else EPISODE_KINDS
+    return GENERATED_KINDS if cfg.demo_noise else EPISODE_KINDS
 
 
 def dataset_features(camera: str, image_size: int, obs_type: str = "pixels_agent_pos") -> dict:
