@@ -175,7 +175,7 @@ def latency(data: str, mode: str, n_envs: int, steps: int, compile: bool = False
 # 4-layer, 8-head ViT over 16-px patches at 224 px per frame, a 384-d, 6-layer, 8-head trunk,
 # K=3 and a frozen CLIP text encoder; batch 8, fp32. Random weights: speed does not depend on them.
 PAPER = {"vision_encoder": "vit", "image_size": 224, "vit_patch_size": 16, "vit_n_layers": 4, "dim_model": 384,
-             "n_layers": 6, "n_heads": 8, "dim_feedforward": 1536}  # fmt: skip
+         "n_layers": 6, "n_heads": 8, "dim_feedforward": 1536}  # fmt: skip
 PAPER_BATCH = 8
 PAPER_CHUNKS = (1, 8, 16, 32)
 # Training levers, measured on a frame encoder's forward + backward alone (the part that dominates).
