@@ -1,6 +1,6 @@
 """Speed of WCM training and inference, measured side by side in one run on this machine.
 
-    python benchmarks/speed.py [--quick] [--json PATH] [--compile] [--only chunked frozen vla latency paper] [--profile]
+    python benchmarks/speed.py [--quick] [--json PATH] [--compile] [--only chunked frozen vla latency paper gpu] [--profile] [--device cuda]
 
 1. Training windows per second, data loading included. A training window is K frames of
    history with a value target and a next-latent target (K+1 frames). Chunked samples
@@ -15,6 +15,9 @@
    `StreamingCritic.step` against their own parts timed alone in the same process; and the levers
    (channels-last, torch.compile, bf16 autocast) on the frame encoders' training step and on the
    streaming step. `--profile` prints where one training step and one inference step go.
+5. `gpu` (only when named, with `--device`, default cuda): the issue's full-size critic (`FULL`: a
+   ViT-B/16 tower per frame, the paper's trunk) streaming one frame per env at batch 1 and 64, fp32 and
+   bf16 autocast, against the paper's 10 Hz control period.
 
 The cached-latent vs image-input comparisons train the same chunked critic with a frozen
 pretrained-size tower (ViT-S/16 at 224 px, random weights: nothing can be downloaded here, and
@@ -262,8 +265,8 @@ def inference_parts(data: str, critic_kw: dict, n_envs: int, steps: int) -> dict
             "stream_step_vs_frame_and_trunk": out["stream_step"] / frame, "peak_mb": _peak_mb()}  # fmt: skip
 
 
-def stream_lever(data: str, critic_kw: dict, n_envs: int, steps: int, mode: str) -> dict:
-    """Seconds per `StreamingCritic.step` in one mode: eager, compiled, or under bf16 autocast."""
+def stream_lever(data: str, critic_kw: dict, n_envs: int, steps: int, mode: str, device: str = "cpu") -> dict:
+    """Seconds per `StreamingCritic.step` in one mode (eager, compiled, or under bf16 autocast) on `device`."""
     import contextlib
 
     import torch
@@ -275,14 +278,25 @@ def stream_lever(data: str, critic_kw: dict, n_envs: int, steps: int, mode: str)
 
     torch.manual_seed(0)
     meta = LeRobotDatasetMetadata("bench", root=data)
-    critic = WCMRewardModel(WCMConfig(**{**CRITIC, **critic_kw}), dataset_meta=meta).eval()
+    critic = WCMRewardModel(WCMConfig(**{**CRITIC, **critic_kw, "device": device}), dataset_meta=meta).to(device).eval()
     cfg, task = critic.config, meta.tasks.index[0]
-    frame = {key: torch.rand(n_envs, *cfg.input_features[key].shape) for key in cfg.observation_keys}
+    frame = {key: torch.rand(n_envs, *cfg.input_features[key].shape, device=device) for key in cfg.observation_keys}
     stream = StreamingCritic(critic, num_envs=n_envs, compile=mode == "compile")
-    bf16 = mode == "bf16"
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    cuda, bf16 = torch.device(device).type == "cuda", mode == "bf16"
+    autocast = torch.autocast(torch.device(device).type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+    def step() -> None:
+        stream.step(frame, task)
+        if cuda:  # kernels run asynchronously: a step ends when the GPU has finished it
+            torch.cuda.synchronize()
+
     with autocast:
-        return {"s_per_step": _median_s(lambda: stream.step(frame, task), steps, warmup=1 if bf16 else 3), "peak_mb": _peak_mb()}
+        s = _median_s(step, steps, warmup=1 if bf16 and not cuda else 3)
+    trainable = sum(p.numel() for p in critic.parameters() if p.requires_grad) / 1e6
+    out = {"s_per_step": s, "peak_mb": _peak_mb(), "trainable_params_m": trainable}
+    if cuda:
+        out |= {"gpu_peak_mb": torch.cuda.max_memory_allocated() / 2**20, "gpu": torch.cuda.get_device_name()}
+    return out
 
 
 def encoder_lever(encoder: str, mode: str, n_frames: int, reps: int) -> dict:
@@ -317,15 +331,17 @@ def encoder_lever(encoder: str, mode: str, n_frames: int, reps: int) -> dict:
     return {"s_per_frame": _median_s(step, reps, warmup=1 if mode == "bf16" else 2) / n_frames, "peak_mb": _peak_mb()}
 
 
-def save_vit_s16(path: Path) -> Path:
-    """ViT-S/16 at 224 px (DINOv2-small's size class) with random weights, saved for from_pretrained."""
+VIT_SIZES = {"s16": {"hidden_size": 384, "intermediate_size": 1536, "num_attention_heads": 6},  # DINOv2-small's class
+             "b16": {}}  # ViTConfig's defaults are ViT-B/16's: 768-d, 12 layers, 12 heads
+
+
+def save_vit(path: Path, size: str = "s16") -> Path:
+    """A 12-layer ViT over 16-px patches at 224 px (`VIT_SIZES`) with random weights, saved for from_pretrained."""
     import torch
     from transformers import ViTConfig, ViTModel
 
     torch.manual_seed(0)
-    config = ViTConfig(image_size=224, patch_size=16, hidden_size=384, intermediate_size=1536,
-                       num_hidden_layers=12, num_attention_heads=6)
-    ViTModel(config).save_pretrained(path)
+    ViTModel(ViTConfig(image_size=224, patch_size=16, num_hidden_layers=12, **VIT_SIZES[size])).save_pretrained(path)
     return path
 
 
@@ -386,7 +402,46 @@ def isolated(fn, *args) -> dict:
         return pool.submit(fn, *args).result()
 
 
-SECTIONS = ("chunked", "frozen", "vla", "latency", "paper")
+# Measured unless --only names others; "gpu" (below) must be named.
+CPU_SECTIONS = ("chunked", "frozen", "vla", "latency", "paper")
+SECTIONS = (*CPU_SECTIONS, "gpu")
+# The issue's full-size critic, for a GPU: a trained ViT-B/16 tower per frame (through
+# `vision_encoder=hf`, projected to the trunk's width) and the paper's trunk, K=3, the CLIP text
+# encoder: about 100M trainable parameters. The paper's robot is controlled at 10 Hz.
+FULL = {**PAPER, "vision_encoder": "hf"}
+FULL_BATCHES = (1, 64)
+CONTROL_HZ = 10
+
+
+def measure_gpu(tmp: Path, quick: bool, device: str) -> dict[str, dict]:
+    """The full-size critic's streaming step on an accelerator, fp32 and bf16, at batch 1 and 64."""
+    import torch
+
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--only gpu needs a CUDA GPU and none is visible; --device=cpu runs the same section on the CPU")
+    kw = {**FULL, "text_encoder": str(save_clip_text(tmp / "clip_text")), "vision_pretrained_name": str(save_vit(tmp / "vit_b16", "b16"))}
+    data = str(make_data(tmp / "full", episodes_per_kind=1, image_size=224))  # only its metadata is read
+    raw: dict[str, dict] = {}
+    for n_envs in FULL_BATCHES[:1] if quick else FULL_BATCHES:
+        for mode in ("eager", "bf16"):
+            print(f"Full-size streaming step on {device}, {mode}, batch {n_envs} ...", flush=True)
+            raw[f"full_stream_{mode}_b{n_envs}"] = isolated(stream_lever, data, kw, n_envs, 3 if quick else 50, mode, device)
+    return raw
+
+
+def report_gpu(raw: dict, device: str) -> dict[str, float]:
+    """Print the full-size streaming step per batch and precision against the 10 Hz control period."""
+    ratios: dict[str, float] = {}
+    first = next(r for name, r in raw.items() if name.startswith("full_stream_"))
+    print(f"\nFull-size critic (a ViT-B/16 tower per 224-px frame, the paper's 384-d 6-layer trunk, K=3, CLIP text; "
+          f"{first['trainable_params_m']:.0f} M trainable parameters) on {first.get('gpu', device)}, "
+          f"streaming step (one new frame per env), goal: within the {1e3 / CONTROL_HZ:.0f} ms of a {CONTROL_HZ} Hz step")
+    for name, r in raw.items():
+        if name.startswith("full_stream_"):
+            mem = f"  GPU peak {r['gpu_peak_mb']:.0f} MB" if "gpu_peak_mb" in r else ""
+            print(f"  {name:<24} {1e3 * r['s_per_step']:8.2f} ms{mem}  ({r['s_per_step'] * CONTROL_HZ:.2f} of a control period)")
+            ratios[f"{name}_of_control_period"] = r["s_per_step"] * CONTROL_HZ
+    return ratios
 
 
 def measure_paper(tmp: Path, quick: bool, passes: int) -> dict[str, dict]:
@@ -529,7 +584,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="fewer steps (finishes within 5 minutes)")
     parser.add_argument("--json", type=Path, help="write the headline ratios and raw figures here")
     parser.add_argument("--compile", action="store_true", help="also measure torch.compile for the streaming critic")
-    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="measure only these sections")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=list(CPU_SECTIONS),
+                        help="measure only these sections (gpu: the full-size critic on --device, only when named)")
+    parser.add_argument("--device", default="cuda", help="gpu section: where the full-size critic runs")
     parser.add_argument("--passes", type=int, default=2, help="paper section: passes over its training configurations (best kept)")
     parser.add_argument("--profile", action="store_true", help="print where the time of a paper-size training and inference step goes")
     args = parser.parse_args()
@@ -551,7 +608,7 @@ def main() -> None:
                 print(f"Training rate: {name} ...", flush=True)
                 raw[name] = isolated(train_rate, data, chunk, train_steps, 32)
         if "frozen" in args.only:
-            tower = str(save_vit_s16(Path(tmp) / "vit_s16"))
+            tower = str(save_vit(Path(tmp) / "vit_s16"))
             frozen = {"vision_encoder": "hf", "vision_pretrained_name": tower, "freeze_vision_encoder": True}
             print("Caching latents with the frozen ViT-S/16 ...", flush=True)
             raw["cache_latents"] = isolated(make_cache, small, tower, Path(tmp) / "latents")
@@ -572,10 +629,14 @@ def main() -> None:
                     raw[f"latency_{mode}_b{n_envs}"] = isolated(latency, data, mode, n_envs, latency_steps, mode.endswith("compiled"))
         if "paper" in args.only:
             raw |= measure_paper(Path(tmp), args.quick, args.passes)
+        if "gpu" in args.only:
+            raw |= measure_gpu(Path(tmp), args.quick, args.device)
 
     ratios = report(raw, modes)
     if "paper" in args.only:
         ratios |= report_paper(raw, args.profile)
+    if "gpu" in args.only:
+        ratios |= report_gpu(raw, args.device)
     if args.json:
         from lerobot_wcm.experiment import write_json_atomic
 
