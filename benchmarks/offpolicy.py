@@ -348,6 +348,28 @@ def report(results: dict, arms: list[str]) -> dict:
     return table
 
 
+def markdown(payload: dict, arms: list[str]) -> str:
+    """The README's tables from a results JSON: per round, each arm's success per task and pooled
+    over every task and seed that finished (mean ± sample std over cells [95% Wilson over episodes])."""
+    results, lines = payload["per_episode"], []
+
+    def cell(s: dict) -> str:
+        std = f" ± {s['success_std']:.2f}" if s["success_std"] is not None else ""
+        lo, hi = s["wilson95"]
+        return f"{s['success_mean']:.2f}{std} [{lo:.2f}, {hi:.2f}]"
+
+    for r, tasks in sorted(payload["table"].items()):
+        names = list(tasks)
+        seeds = ", ".join(f"{t} {len(next(iter(tasks[t].values()))['per_seed'])}" for t in names)
+        lines += [f"\n**Round {r}** (seeds per task: {seeds})\n", f"| arm | {' | '.join(names)} | all tasks |",
+                  "|---" * (len(names) + 2) + "|"]  # fmt: skip
+        for arm in arms:
+            pooled = {f"{t}/{s}": c[r][arm] for t in names for s, c in results[t].items() if r in c and arm in c[r]}
+            row = [cell(tasks[t][arm]) if arm in tasks[t] else "" for t in names]
+            lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled)) if pooled else ''} |")
+    return "\n".join(lines)
+
+
 def plot(table: dict, phases: dict, path: Path) -> None:
     from lerobot_wcm.evaluation.plots import pyplot
 
@@ -397,7 +419,11 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
     parser.add_argument("--screen", nargs="+", metavar="TASK",
                         help="only build seed 0's round-0 buffer of these tasks and print its SFT policy's success")
+    parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
     args = parser.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(args.json.read_text()), args.arms))
+        return
     if args.dev_task in args.tasks:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
     cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {})}

@@ -103,6 +103,8 @@ def test_success_summary_uses_the_sample_std_and_wilson_intervals():
 
 
 def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
+    from lerobot_wcm.experiment import wilson
+
     spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
     offpolicy = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(offpolicy)
@@ -114,6 +116,14 @@ def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
     assert table["1"]["a"]["bc"]["per_seed"] == {"0": 0.5, "1": 1.0} and table["1"]["a"]["bc"]["episodes"] == 4
     assert table["1"]["a"]["awr_wcm"]["seeds"] == 1 and table["2"]["a"]["bc"]["success_mean"] == 0.0
     assert offpolicy.DEFAULT_ARMS == [a for a in offpolicy.ALL_ARMS if a != "recap_lambda0"]
+    # The README's tables: task a's bc over its 2 seeds, and pooled over every finished cell (here
+    # task b's one seed too): mean of the cell rates 0.5, 1.0, 0.0 and Wilson over 3 of 6 episodes.
+    results["b"] = {"0": {"1": {"bc": [False, False]}}}
+    text = offpolicy.markdown({"table": offpolicy.report(results, ["bc", "awr_wcm"]), "per_episode": results}, ["bc", "awr_wcm"])
+    (lo_a, hi_a), (lo, hi) = wilson(3, 4), wilson(3, 6)
+    assert f"| bc | 0.75 ± 0.35 [{lo_a:.2f}, {hi_a:.2f}] | 0.00 [0.00, 0.66] | 0.50 ± 0.50 [{lo:.2f}, {hi:.2f}] |" in text
+    assert "| awr_wcm | 1.00 [0.34, 1.00] |  | 1.00 [0.34, 1.00] |" in text
+    assert "seeds per task: a 2, b 1" in text and "**Round 2**" in text
 
 
 def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(tmp_path):
