@@ -48,7 +48,10 @@ run again, and a round whose predecessor's policies are missing trains them agai
 commands and seeds). Cells run whole, all rounds in one job, so a stopped run loses only its
 unfinished cell-rounds. The
 report gives per task and arm the mean and sample std (ddof=1) over seeds and a 95% Wilson interval
-over all evaluation episodes. ``--jobs 2`` runs two cells side by side (one per core).
+over all evaluation episodes, and for each adjacent pair of the order the issue hopes for
+(``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
+(``ranking``: every arm of a cell is evaluated from the same resets). ``--jobs 2`` runs two cells
+side by side (one per core). ``--markdown --json PATH`` prints the README's tables from a results JSON.
 """
 
 from __future__ import annotations
@@ -90,6 +93,9 @@ def awr_flags(beta: float) -> list[str]:
 
 # collect-rollouts --seed of each rollout set, and lerobot-eval's reset seeds: disjoint streams.
 SFT_ROLLOUT_SEED, ROUND_ROLLOUT_SEED, EVAL_SEED = 100, 200, 30_000_000
+# The order the issue hopes for, one adjacent pair at a time (better, worse): each is tested on its own.
+GOAL_PAIRS = (("awr_wcm", "awr_lambda0"), ("awr_lambda0", "awr_single_frame"), ("awr_single_frame", "filtered_bc"),
+              ("filtered_bc", "bc"), ("recap_wcm", "recap_single_frame"), ("recap_single_frame", "filtered_bc"))  # fmt: skip
 PRESETS = {
     False: {"episodes_per_kind": 10, "demo_noise": [0.5, 1.0, 2.0], "sft_rollouts": 30, "round_rollouts": 30,
             "critic_steps": 500, "policy_steps": 1000, "eval_episodes": 50, "seeds": [0, 1, 2]},
@@ -348,6 +354,36 @@ def report(results: dict, arms: list[str]) -> dict:
     return table
 
 
+def ranking(results: dict, pairs=GOAL_PAIRS, n_boot: int = 10_000, seed: int = 0) -> dict:
+    """Per round and pair (a, b): success(a) - success(b) over the cells where both finished, with a
+    95% paired hierarchical bootstrap interval.
+
+    Every arm of a cell is evaluated from the same reset seeds, so episode i of `a` and of `b` is a
+    pair. A resample draws each task's seeds with replacement (the tasks are the reported ones; the
+    seeds are what varies), then each drawn cell's episode indices with replacement, shared by both
+    arms. With one seed per task the interval holds evaluation noise only.
+    """
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    for r in sorted({r for cells in results.values() for c in cells.values() for r in c}):
+        for a, b in pairs:
+            cells = {task: [np.array(c[r][a], float) - np.array(c[r][b], float) for c in seeds.values()
+                            if a in c.get(r, {}) and b in c.get(r, {})] for task, seeds in results.items()}  # fmt: skip
+            cells = {task: d for task, d in cells.items() if d}
+            if not cells:
+                continue
+            boot = np.zeros(n_boot)
+            for d in map(np.stack, cells.values()):  # (seeds, episodes) of one task
+                seeds, episodes = rng.integers(len(d), size=(n_boot, len(d), 1)), rng.integers(d.shape[1], size=(n_boot, *d.shape))
+                boot += d[seeds, episodes].mean(-1).sum(-1)
+            boot /= sum(len(d) for d in cells.values())
+            point = float(np.mean([x.mean() for d in cells.values() for x in d]))
+            lo, hi = np.quantile(boot, [0.025, 0.975])
+            out.setdefault(r, {})[f"{a} - {b}"] = {"diff": point, "ci95": [float(lo), float(hi)], "p_diff_gt_0": float((boot > 0).mean()),
+                                                   "cells": sum(len(d) for d in cells.values())}  # fmt: skip
+    return out
+
+
 def markdown(payload: dict, arms: list[str]) -> str:
     """The README's tables from a results JSON: per round, each arm's success per task and pooled
     over every task and seed that finished (mean ± sample std over cells [95% Wilson over episodes])."""
@@ -367,17 +403,37 @@ def markdown(payload: dict, arms: list[str]) -> str:
             pooled = {f"{t}/{s}": c[r][arm] for t in names for s, c in results[t].items() if r in c and arm in c[r]}
             row = [cell(tasks[t][arm]) if arm in tasks[t] else "" for t in names]
             lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled)) if pooled else ''} |")
+    for r, pairs in ranking(results).items():
+        title = f"**The goal's order, round {r}** (success difference over the cells where both arms finished; 95% paired hierarchical bootstrap)"
+        lines += [f"\n{title}\n", "| pair | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
+        for pair, d in pairs.items():
+            lines.append(f"| {pair} | {d['diff']:+.3f} | [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |")
     return "\n".join(lines)
 
 
-def plot(table: dict, phases: dict, path: Path) -> None:
+def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None) -> None:
+    """Success per task, arm and round; the goal's pairs (`ranking`) per round; the dev-task phases."""
     from lerobot_wcm.evaluation.plots import pyplot
 
     plt = pyplot()
     tasks = sorted({t for r in table.values() for t in r})
     rounds = sorted(table)
-    n = len(tasks) + (2 if phases else 0)
+    n = len(tasks) + (1 if ranks else 0) + (2 if phases else 0)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
+    if ranks:
+        ax = axes[0][len(tasks)]
+        names = list(dict.fromkeys(name for pairs in ranks.values() for name in pairs))
+        for j, (r, pairs) in enumerate(sorted(ranks.items())):
+            y = np.array([names.index(name) for name in pairs]) + 0.25 * j
+            diff = np.array([d["diff"] for d in pairs.values()])
+            err = np.abs(np.array([d["ci95"] for d in pairs.values()]).T - diff)
+            ax.errorbar(diff, y, xerr=err, fmt="o", capsize=2, label=f"round {r}")
+        ax.set_yticks(np.arange(len(names)) + 0.125 * (len(ranks) - 1), names, fontsize=7)
+        ax.invert_yaxis()
+        ax.axvline(0, color="gray", lw=0.8)
+        ax.set_xlabel("success difference (95% paired bootstrap)")
+        ax.set_title("the goal's order, pair by pair", fontsize=9)
+        ax.legend(fontsize=7)
     for ax, task in zip(axes[0], tasks, strict=False):
         for j, r in enumerate(rounds):
             rows = table[r].get(task, {})
@@ -453,11 +509,11 @@ def main() -> None:
                 phases[name] = phase_weights(adv)
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
         payload = {"settings": settings, "selection": selection, "phases_dev_n10": phases, "table": table,
-                   "per_episode": results}  # fmt: skip
+                   "ranking": ranking(results), "per_episode": results}  # fmt: skip
         if args.json:
             write_json_atomic(args.json, payload)
         if args.plot and table:
-            plot(table, phases, args.plot)
+            plot(table, phases, args.plot, payload["ranking"])
 
     lock = threading.Lock()
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:

@@ -126,6 +126,30 @@ def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
     assert "seeds per task: a 2, b 1" in text and "**Round 2**" in text
 
 
+def test_offpolicy_ranking_pairs_the_arms_episode_by_episode():
+    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
+    offpolicy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(offpolicy)
+    rng = np.random.default_rng(0)
+    episodes = {s: list(rng.random(50) < 0.5) for s in "012"}
+    # b equals a episode by episode (the same resets): an unpaired bootstrap would give a wide
+    # interval around 0, the paired one gives exactly 0.
+    same = {"t": {s: {"1": {"a": e, "b": e}} for s, e in episodes.items()}}
+    d = offpolicy.ranking(same, pairs=[("a", "b")], n_boot=500)["1"]["a - b"]
+    assert d["diff"] == 0 and d["ci95"] == [0, 0] and d["p_diff_gt_0"] == 0 and d["cells"] == 3
+    # a succeeds on every episode b fails, b on none: +1 exactly. Then a real difference.
+    flip = {"t": {s: {"1": {"a": [True] * 50, "b": [False] * 50}} for s in "012"}}
+    assert offpolicy.ranking(flip, pairs=[("a", "b")], n_boot=200)["1"]["a - b"]["ci95"] == [1, 1]
+    better = {"t": {s: {"1": {"a": [x or i % 4 == 0 for i, x in enumerate(e)], "b": e}} for s, e in episodes.items()},
+              "u": {"0": {"1": {"a": [True, False], "b": [False, False]}}, "1": {"2": {"a": [True]}}}}  # fmt: skip
+    out = offpolicy.ranking(better, pairs=[("a", "b"), ("a", "missing")], n_boot=2000)
+    d = out["1"]["a - b"]
+    gain = np.mean([np.mean([x or i % 4 == 0 for i, x in enumerate(e)]) - np.mean(e) for e in episodes.values()])
+    assert d["diff"] == pytest.approx((3 * gain + 0.5) / 4) and d["cells"] == 4  # "u" seed 1 has no round 1
+    assert 0 < d["ci95"][0] < d["diff"] < d["ci95"][1] and d["p_diff_gt_0"] == 1
+    assert set(out) == {"1"} and "a - missing" not in out["1"]  # round 2 has no pair with both arms
+
+
 def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(tmp_path):
     spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
     offpolicy = importlib.util.module_from_spec(spec)
