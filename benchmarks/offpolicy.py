@@ -43,10 +43,12 @@ benchmark's and the on-policy one's tasks) this SFT policy already succeeds in e
 Every step is resumable (finished steps are kept under ``--out_dir``; a cell's result file marks it
 done) and ``--json`` is rewritten as each cell-round finishes, with every seed's per-episode successes.
 The ``--json`` of an earlier run with the same settings is also a resume point when its ``--out_dir``
-is gone (another machine, a fresh checkout): its recorded rounds and development selection are not
-run again, and a round whose predecessor's policies are missing trains them again first (the same
-commands and seeds). Cells run whole, all rounds in one job, so a stopped run loses only its
-unfinished cell-rounds. The
+is gone (another machine, a fresh checkout): its recorded cells and development selection are not
+run again. A cell with only some rounds recorded and its policies gone runs again whole, and its new
+results replace the recorded ones: training is bit-reproducible on one machine but not across
+machines (measured: the same commands gave other policies in another session), so a round 2 built on
+retrained round-1 policies would not follow from the recorded round 1. Cells run whole, all rounds in
+one job, so a stopped run loses only its unfinished cell-rounds. The
 report gives per task and arm the mean and sample std (ddof=1) over seeds and a 95% Wilson interval
 over all evaluation episodes, and for each adjacent pair of the order the issue hopes for
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
@@ -249,8 +251,6 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict) -> dict[str, li
         buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
         if r > 1:  # the previous round's policy collects rollouts into the previous round's buffer
             before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
-            # Trained again (the same command, seeds and data) when its round's result came from
-            # an earlier session's --json and its outputs are gone.
             previous = cell.arm(arm, before, choice, f"r{r - 1}")
             cell.collect(previous, before, buffer, cell.cfg["round_rollouts"], ROUND_ROLLOUT_SEED + 10 * r + cell.seed,
                          f"rollouts_r{r}_{arm}")  # fmt: skip
@@ -278,6 +278,20 @@ def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
                     write_json_atomic(result_file, result)
     if previous["selection"] is not None and not (dev.root / "selection.json").is_file():
         write_json_atomic(dev.root / "selection.json", previous["selection"])
+
+
+def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
+    """Forget a partly recorded cell's results when its last recorded round's policies are gone
+    (module docstring: retrained policies are another draw); returns whether it did."""
+    recorded = sorted(cell.root.glob("result_r*.json"))
+    if not 0 < len(recorded) < rounds:
+        return False
+    last = len(recorded)
+    if all((cell.root / f"policy_{arm}_r{last}" / "checkpoints" / "last" / "pretrained_model").is_dir() for arm in arms):
+        return False
+    for f in recorded:
+        f.unlink()
+    return True
 
 
 def select_estimator(cell: Cell) -> dict:
@@ -525,6 +539,8 @@ def main() -> None:
 
         def cell_job(task: str, seed: int) -> None:
             cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
+            if drop_stale_rounds(cell, args.arms, args.rounds):
+                say(f"{task} seed {seed}: its recorded rounds' policies are gone; the cell runs again whole")
             for r in range(1, args.rounds + 1):
                 res = run_round(cell, args.arms, r, chosen.result()["choice"])
                 with lock:

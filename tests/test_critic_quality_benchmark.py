@@ -3,6 +3,7 @@ per-seed values and sample stds, written atomically."""
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +169,17 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(tmp
     assert offpolicy.run_round(cell, ["bc"], 1, selection["choice"]) == {"bc": [True, False]}
     with pytest.raises(SystemExit, match="other settings"):
         offpolicy.restore(previous, {**settings, "seeds": [0]}, tmp_path, dev)
+    # Of 2 rounds only round 1 is recorded, and its policies are gone: the cell must run again whole
+    # (retrained round-1 policies are another draw); with them on disk, or all rounds recorded, it stays.
+    for arm in ("bc", "awr_wcm"):
+        (cell.root / f"policy_{arm}_r1" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+    assert not offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)
+    assert not offpolicy.drop_stale_rounds(cell, ["bc"], rounds=1)
+    assert (cell.root / "result_r1.json").is_file()
+    shutil.rmtree(cell.root / "policy_awr_wcm_r1")
+    assert offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)
+    assert not (cell.root / "result_r1.json").exists()
+    assert not offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)  # nothing recorded: a fresh cell
 
 
 def test_write_json_atomic_replaces_whole_files_only(tmp_path):

@@ -181,7 +181,8 @@ def test_per_sample_loss_and_its_mean():
     torch.manual_seed(1)
     mean, _ = policy.forward(b)
     assert per_sample.shape == (5,) and per_sample.requires_grad and "kld_loss" in info
-    torch.testing.assert_close(per_sample.mean(), mean, rtol=0, atol=1e-6)
+    # Relative: the two reductions sum in another order, and at a loss of ~25 one float32 ulp is ~2e-6.
+    torch.testing.assert_close(per_sample.mean(), mean, rtol=1e-6, atol=0)
     with pytest.raises(ValueError, match="reduction"):
         policy.forward(b, reduction="sum")
 
