@@ -260,7 +260,9 @@ def test_success_ends_episodes_mid_chunk_with_a_sparse_reward(tmp_path, critic_t
         assert s["episodes"] == 4 and s["success_rate"] == 1.0 and s["episode_return"] == 1.0
         assert s["env_steps"] - (stats[0]["env_steps"] if s is stats[1] else 0) == 12
         assert s["reward_mean"] == 0.5  # +1 once per episode, the shaped reward ignored
-        assert s["first_ratio_max_abs_dev"] == 0.0
+        # Not bit-exact: the update recomputes log-probs over other batch shapes, whose float32 sums
+        # round differently on some CPUs (measured: 9.5e-7 here with torch 2.11); a wrong log-prob is far off.
+        assert s["first_ratio_max_abs_dev"] < 1e-5, s["first_ratio_max_abs_dev"]
     assert _Toy.steps_done == 24
 
 
