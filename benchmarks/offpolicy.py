@@ -53,7 +53,8 @@ report gives per task and arm the mean and sample std (ddof=1) over seeds and a 
 over all evaluation episodes, and for each adjacent pair of the order the issue hopes for
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
 (``ranking``: every arm of a cell is evaluated from the same resets). ``--jobs 2`` runs two cells
-side by side (one per core). ``--markdown --json PATH`` prints the README's tables from a results JSON.
+side by side (one per core), ``--arm_jobs 2`` a cell's arms, and ``--cells TASK:SEED ...`` only
+those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the README's tables from a results JSON.
 """
 
 from __future__ import annotations
@@ -241,21 +242,30 @@ def prepare(cell: Cell, arms: list[str]) -> None:
             cell.evaluate(cell.arm(arm, cell.buffer(), {}, "r1"), f"{arm}_r1")
 
 
-def run_round(cell: Cell, arms: list[str], r: int, choice: dict) -> dict[str, list[bool]]:
-    """Round `r` of every arm (round r > 1 needs round r - 1's policies); returns {arm: per-episode successes}."""
+def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) -> dict[str, list[bool]]:
+    """Round `r` of every arm (round r > 1 needs round r - 1's policies), `jobs` arms side by side;
+    returns {arm: per-episode successes}."""
     result_file = cell.root / f"result_r{r}.json"
     if result_file.is_file():
         return json.loads(result_file.read_text())
-    out: dict[str, list[bool]] = {}
-    for arm in arms:
+    if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
+        returns = cell.returns(cell.buffer())
+        for name in dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))):
+            cell.advantages(cell.critic(name, returns, "r1"), returns, choice["estimator"], choice["normalize"])
+
+    def one(arm: str) -> list[bool]:
         buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
         if r > 1:  # the previous round's policy collects rollouts into the previous round's buffer
             before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
             previous = cell.arm(arm, before, choice, f"r{r - 1}")
             cell.collect(previous, before, buffer, cell.cfg["round_rollouts"], ROUND_ROLLOUT_SEED + 10 * r + cell.seed,
                          f"rollouts_r{r}_{arm}")  # fmt: skip
-        out[arm] = cell.evaluate(cell.arm(arm, buffer, choice, f"r{r}"), f"{arm}_r{r}")
-        say(f"{cell.task} seed {cell.seed} round {r} {arm:<20} success {np.mean(out[arm]):.2f}")
+        success = cell.evaluate(cell.arm(arm, buffer, choice, f"r{r}"), f"{arm}_r{r}")
+        say(f"{cell.task} seed {cell.seed} round {r} {arm:<20} success {np.mean(success):.2f}")
+        return success
+
+    with ThreadPoolExecutor(max(jobs, 1)) as pool:  # each arm's later steps write only its own folders
+        out = dict(zip(arms, pool.map(one, arms)))
     write_json_atomic(result_file, out)
     return out
 
@@ -487,6 +497,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+")
     parser.add_argument("--choice", help="skip the development run: EST/NORM/BETA, e.g. n10/per_task/1.0")
     parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
+    parser.add_argument("--arm_jobs", type=int, default=1, help="arms of a cell-round run side by side")
+    parser.add_argument("--cells", nargs="+", metavar="TASK:SEED",
+                        help="run only these of the grid's cells (the others stay as recorded)")
     parser.add_argument("--screen", nargs="+", metavar="TASK",
                         help="only build seed 0's round-0 buffer of these tasks and print its SFT policy's success")
     parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
@@ -497,6 +510,9 @@ def main() -> None:
     if args.dev_task in args.tasks:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
     cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {})}
+    unknown = set(args.cells or ()) - {f"{t}:{s}" for s in cfg["seeds"] for t in args.tasks}
+    if unknown:
+        parser.error(f"--cells {sorted(unknown)} are not in the grid (--tasks x --seeds); write them as TASK:SEED")
     out = args.out_dir / ("quick" if args.quick else "full")
     start = time.perf_counter()
     results: dict[str, dict[str, dict]] = {task: {} for task in args.tasks}
@@ -513,6 +529,12 @@ def main() -> None:
     settings = {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks, "dev_task": args.dev_task}
     previous = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
     restore(previous, settings, out, dev)
+    for task in args.tasks:  # every recorded cell-round is in --json from the first write on
+        for seed in cfg["seeds"]:
+            for r in range(1, args.rounds + 1):
+                f = out / task / f"seed{seed}" / f"result_r{r}.json"
+                if f.is_file():
+                    results[task].setdefault(str(seed), {})[str(r)] = json.loads(f.read_text())
 
     def write() -> None:
         table = report(results, args.arms)
@@ -541,8 +563,10 @@ def main() -> None:
             cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
             if drop_stale_rounds(cell, args.arms, args.rounds):
                 say(f"{task} seed {seed}: its recorded rounds' policies are gone; the cell runs again whole")
+                with lock:
+                    results[task].pop(str(seed), None)
             for r in range(1, args.rounds + 1):
-                res = run_round(cell, args.arms, r, chosen.result()["choice"])
+                res = run_round(cell, args.arms, r, chosen.result()["choice"], args.arm_jobs)
                 with lock:
                     results[task].setdefault(str(seed), {})[str(r)] = res
                     write()
@@ -558,6 +582,8 @@ def main() -> None:
             return 0 if n == args.rounds else 1 if n == 0 else 2
 
         cells = sorted(((s, t) for s in cfg["seeds"] for t in args.tasks), key=order)
+        if args.cells:  # the others keep what is recorded, and nothing of theirs runs
+            cells = [c for c in cells if f"{c[1]}:{c[0]}" in args.cells]
         if not (dev.root / "selection.json").is_file() and not args.choice:
             # While the development run goes on, the other worker prepares the first fresh cell
             # (the steps that need no estimator).

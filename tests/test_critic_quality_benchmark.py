@@ -4,6 +4,7 @@ per-seed values and sample stds, written atomically."""
 import importlib.util
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -208,3 +209,40 @@ def test_stored_results_carry_sample_stds():
                 assert stat["std"] == pytest.approx(stat["std_population"] * np.sqrt(3 / 2))
     for r in json.loads((results / "offpolicy_v1_pixels.json").read_text()).values():
         assert r["success_std"] == pytest.approx(np.std(list(r["per_seed"].values()), ddof=1))
+
+
+def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(tmp_path):
+    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
+    offpolicy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(offpolicy)
+    calls, lock = [], threading.Lock()
+
+    class Fake(offpolicy.Cell):  # records the steps instead of running them
+        def buffer(self):
+            return self.root / "data" / "round0"
+
+        def returns(self, buffer):
+            return buffer
+
+        def critic(self, name, returns, tag):
+            return Path(f"critic_{name}_{tag}")
+
+        def advantages(self, critic, returns, estimator, normalize):
+            with lock:
+                calls.append(("adv", critic.name, estimator))
+
+        def arm(self, arm, buffer, choice, tag):
+            with lock:
+                calls.append(("arm", arm, tag))
+            return Path(arm)
+
+        def evaluate(self, policy, name):
+            return [name.startswith("awr"), True]
+
+    arms = ["bc", "awr_wcm", "recap_wcm", "awr_single_frame"]
+    out = offpolicy.run_round(Fake("t", 0, {}, tmp_path), arms, 1, {"estimator": "mc", "normalize": "per_task"}, jobs=3)
+    assert list(out) == arms and out["awr_wcm"] == [True, True] and out["bc"] == [False, True]
+    # One labelling per critic, all before any arm trains (AWR and RECAP of WCM share it).
+    assert calls[:2] == [("adv", "critic_wcm_r1", "mc"), ("adv", "critic_single_frame_r1", "mc")]
+    assert sorted(c[1] for c in calls[2:]) == sorted(arms) and all(c[0] == "arm" for c in calls[2:])
+    assert json.loads((tmp_path / "result_r1.json").read_text()) == out
