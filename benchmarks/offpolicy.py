@@ -54,7 +54,8 @@ over all evaluation episodes, and for each adjacent pair of the order the issue 
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
 (``ranking``: every arm of a cell is evaluated from the same resets). ``--jobs 2`` runs two cells
 side by side (one per core), ``--arm_jobs 2`` a cell's arms, and ``--cells TASK:SEED ...`` only
-those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the README's tables from a results JSON.
+those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
+README's tables from a results JSON.
 """
 
 from __future__ import annotations
@@ -231,11 +232,16 @@ def say(text: str) -> None:
         print(text, flush=True)
 
 
+def critic_names(arms: list[str]) -> list[str]:
+    """The critics the arms use, in order, once each (AWR and RECAP of one critic share it)."""
+    return list(dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))))
+
+
 def prepare(cell: Cell, arms: list[str]) -> None:
     """Round 1's steps that do not depend on the advantage estimator (the buffer, the critics, the BC
     arms), so that a cell need not wait idle for the development run."""
     returns = cell.returns(cell.buffer())
-    for name in dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))):
+    for name in critic_names(arms):
         cell.critic(name, returns, "r1")
     for arm in ("bc", "filtered_bc"):
         if arm in arms:
@@ -250,7 +256,7 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
         return json.loads(result_file.read_text())
     if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
         returns = cell.returns(cell.buffer())
-        for name in dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))):
+        for name in critic_names(arms):
             cell.advantages(cell.critic(name, returns, "r1"), returns, choice["estimator"], choice["normalize"])
 
     def one(arm: str) -> list[bool]:
@@ -574,7 +580,7 @@ def main() -> None:
         # Cell by cell, all rounds of a cell in one job: a session that ends loses only its
         # unfinished cells, and a cell's round r + 1 finds round r's policies still on disk. Cells
         # whose rounds are all in --json come first (they cost nothing), then the fresh ones, then
-        # those with only some rounds recorded (their earlier policies must be trained again).
+        # those with only some rounds recorded (run again whole where their policies are gone).
         recorded = previous.get("per_episode", {})
 
         def order(cell: tuple[int, str]) -> int:
