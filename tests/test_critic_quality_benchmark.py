@@ -13,12 +13,21 @@ import pytest
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "critic_quality.py"
 
 
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("critic_quality", SCRIPT)
+def _load(path: Path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return _load(SCRIPT)
+
+
+@pytest.fixture(scope="module")
+def offpolicy():
+    return _load(SCRIPT.with_name("offpolicy.py"))
 
 
 def _flags(flags: list[str]) -> dict[str, str | float]:
@@ -104,12 +113,9 @@ def test_success_summary_uses_the_sample_std_and_wilson_intervals():
     assert wilson(25, 50) == pytest.approx((0.3664, 0.6336), abs=1e-4)
 
 
-def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
+def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm(offpolicy):
     from lerobot_wcm.experiment import wilson
 
-    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
-    offpolicy = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(offpolicy)
     results = {"a": {"0": {"1": {"bc": [True, False], "awr_wcm": [True, True]}, "2": {"bc": [False, False]}},
                      "1": {"1": {"bc": [True, True]}}},
                "b": {}}  # fmt: skip
@@ -128,10 +134,7 @@ def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm():
     assert "seeds per task: a 2, b 1" in text and "**Round 2**" in text
 
 
-def test_offpolicy_ranking_pairs_the_arms_episode_by_episode():
-    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
-    offpolicy = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(offpolicy)
+def test_offpolicy_ranking_pairs_the_arms_episode_by_episode(offpolicy):
     rng = np.random.default_rng(0)
     episodes = {s: list(rng.random(50) < 0.5) for s in "012"}
     # b equals a episode by episode (the same resets): an unpaired bootstrap would give a wide
@@ -152,10 +155,7 @@ def test_offpolicy_ranking_pairs_the_arms_episode_by_episode():
     assert set(out) == {"1"} and "a - missing" not in out["1"]  # round 2 has no pair with both arms
 
 
-def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(tmp_path):
-    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
-    offpolicy = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(offpolicy)
+def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(offpolicy, tmp_path):
     settings = {"seeds": [0, 1], "tasks": ["a"]}
     selection = {"choice": {"estimator": "mc", "normalize": "per_task", "beta": 1.0}}
     previous = {"settings": settings, "selection": selection, "per_episode": {"a": {"1": {"1": {"bc": [True, False]}}}}}
@@ -211,10 +211,7 @@ def test_stored_results_carry_sample_stds():
         assert r["success_std"] == pytest.approx(np.std(list(r["per_seed"].values()), ddof=1))
 
 
-def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(tmp_path):
-    spec = importlib.util.spec_from_file_location("offpolicy", SCRIPT.with_name("offpolicy.py"))
-    offpolicy = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(offpolicy)
+def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(offpolicy, tmp_path):
     calls, lock = [], threading.Lock()
 
     class Fake(offpolicy.Cell):  # records the steps instead of running them
