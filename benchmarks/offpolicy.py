@@ -131,8 +131,20 @@ class Cell:
         self.task, self.seed, self.cfg, self.root = task, seed, cfg, root
         self.logs = root / "logs"
 
+    @classmethod
+    def under(cls, out: Path, task: str, seed: int, cfg: dict) -> Cell:
+        """The cell of (task, seed) in the benchmark's ``--out_dir``."""
+        return cls(task, seed, cfg, out / task / f"seed{seed}")
+
     def log(self, name: str) -> Path:
         return self.logs / f"{name}.log"
+
+    def result(self, r: int) -> Path:
+        """Round `r`'s per-episode successes of every arm: a round is recorded once this file exists."""
+        return self.root / f"result_r{r}.json"
+
+    def policy(self, name: str) -> Path:
+        return self.root / f"policy_{name}" / "checkpoints" / "last" / "pretrained_model"
 
     # ---- data ---------------------------------------------------------------------------------
     def buffer(self) -> Path:
@@ -184,8 +196,7 @@ class Cell:
 
     # ---- policies -----------------------------------------------------------------------------
     def train_policy(self, name: str, data: Path, repo_id: str, extra: list[str], policy_type: str) -> Path:
-        out = self.root / f"policy_{name}"
-        policy = out / "checkpoints" / "last" / "pretrained_model"
+        out, policy = self.root / f"policy_{name}", self.policy(name)
         if not trained(out):
             steps = self.cfg["policy_steps"]
             run([bin_path("lerobot-train"), f"--policy.type={policy_type}", *ACT_FLAGS, f"--dataset.repo_id={repo_id}",
@@ -251,7 +262,7 @@ def prepare(cell: Cell, arms: list[str]) -> None:
 def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) -> dict[str, list[bool]]:
     """Round `r` of every arm (round r > 1 needs round r - 1's policies), `jobs` arms side by side;
     returns {arm: per-episode successes}."""
-    result_file = cell.root / f"result_r{r}.json"
+    result_file = cell.result(r)
     if result_file.is_file():
         return json.loads(result_file.read_text())
     if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
@@ -289,7 +300,7 @@ def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
     for task, seeds in previous["per_episode"].items():
         for seed, rounds in seeds.items():
             for r, result in rounds.items():
-                result_file = out / task / f"seed{seed}" / f"result_r{r}.json"
+                result_file = Cell.under(out, task, int(seed), {}).result(int(r))
                 if not result_file.is_file():
                     write_json_atomic(result_file, result)
     if previous["selection"] is not None and not (dev.root / "selection.json").is_file():
@@ -299,11 +310,11 @@ def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
 def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
     """Forget a partly recorded cell's results when its last recorded round's policies are gone
     (module docstring: retrained policies are another draw); returns whether it did."""
-    recorded = sorted(cell.root.glob("result_r*.json"))
+    recorded = [cell.result(r) for r in range(1, rounds + 1) if cell.result(r).is_file()]
     if not 0 < len(recorded) < rounds:
         return False
     last = len(recorded)
-    if all((cell.root / f"policy_{arm}_r{last}" / "checkpoints" / "last" / "pretrained_model").is_dir() for arm in arms):
+    if all(cell.policy(f"{arm}_r{last}").is_dir() for arm in arms):
         return False
     for f in recorded:
         f.unlink()
@@ -522,10 +533,10 @@ def main() -> None:
     out = args.out_dir / ("quick" if args.quick else "full")
     start = time.perf_counter()
     results: dict[str, dict[str, dict]] = {task: {} for task in args.tasks}
-    dev = Cell(args.dev_task, 0, cfg, out / args.dev_task / "seed0")
+    dev = Cell.under(out, args.dev_task, 0, cfg)
     if args.screen:
         with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
-            rows = list(pool.map(lambda t: screen(Cell(t, 0, cfg, out / t / "seed0")), args.screen))
+            rows = list(pool.map(lambda t: screen(Cell.under(out, t, 0, cfg)), args.screen))
         for row in rows:
             say(json.dumps(row))
         if args.json:
@@ -538,7 +549,7 @@ def main() -> None:
     for task in args.tasks:  # every recorded cell-round is in --json from the first write on
         for seed in cfg["seeds"]:
             for r in range(1, args.rounds + 1):
-                f = out / task / f"seed{seed}" / f"result_r{r}.json"
+                f = Cell.under(out, task, seed, cfg).result(r)
                 if f.is_file():
                     results[task].setdefault(str(seed), {})[str(r)] = json.loads(f.read_text())
 
@@ -566,7 +577,7 @@ def main() -> None:
             chosen = pool.submit(select_estimator, dev)  # first, so that no cell waits on a queued job
 
         def cell_job(task: str, seed: int) -> None:
-            cell = Cell(task, seed, cfg, out / task / f"seed{seed}")
+            cell = Cell.under(out, task, seed, cfg)
             if drop_stale_rounds(cell, args.arms, args.rounds):
                 say(f"{task} seed {seed}: its recorded rounds' policies are gone; the cell runs again whole")
                 with lock:
@@ -594,7 +605,7 @@ def main() -> None:
             # While the development run goes on, the other worker prepares the first fresh cell
             # (the steps that need no estimator).
             s, t = next(((s, t) for s, t in cells if order((s, t)) == 1), cells[0])
-            pool.submit(prepare, Cell(t, s, cfg, out / t / f"seed{s}"), args.arms)
+            pool.submit(prepare, Cell.under(out, t, s, cfg), args.arms)
         jobs = [pool.submit(cell_job, t, s) for s, t in cells]
         chosen.result()
         with lock:

@@ -159,10 +159,10 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
     settings = {"seeds": [0, 1], "tasks": ["a"]}
     selection = {"choice": {"estimator": "mc", "normalize": "per_task", "beta": 1.0}}
     previous = {"settings": settings, "selection": selection, "per_episode": {"a": {"1": {"1": {"bc": [True, False]}}}}}
-    dev = offpolicy.Cell("dev", 0, {}, tmp_path / "dev" / "seed0")
+    dev = offpolicy.Cell.under(tmp_path, "dev", 0, {})
     offpolicy.restore(previous, settings, tmp_path, dev)
     # The recorded round is done (run_round returns it without running anything), the selection too.
-    cell = offpolicy.Cell("a", 1, {}, tmp_path / "a" / "seed1")
+    cell = offpolicy.Cell.under(tmp_path, "a", 1, {})
     assert offpolicy.run_round(cell, ["bc"], 1, selection["choice"]) == {"bc": [True, False]}
     assert offpolicy.select_estimator(dev) == selection
     # A recorded result file is never overwritten, and other settings are refused, not merged.
