@@ -175,8 +175,10 @@ class Cell:
         return out
 
     # ---- critic and advantages ----------------------------------------------------------------
-    def critic(self, name: str, returns: Path, tag: str) -> Path:
-        out = self.root / f"critic_{name}_{tag}"
+    def critic(self, name: str, returns: Path) -> Path:
+        """The `name` critic trained on `returns`. It is named for its buffer, not its round: in round 2
+        AWR and RECAP of one critic have buffers of their own rollouts, so each needs its own critic."""
+        out = self.root / f"critic_{name}_on_{returns.name.removesuffix('_returns')}"
         if not trained(out):
             run([bin_path("lerobot-train"), "--reward_model.type=wcm", "--reward_model.device=cpu",
                  "--reward_model.text_encoder=null", "--reward_model.optimizer_lr=1e-3", *CRITIC_FLAGS, *CRITICS[name],
@@ -225,7 +227,7 @@ class Cell:
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={successes_flag(returns)}"],
                                      "weighted_act")  # fmt: skip
         method, critic_name = arm.split("_", 1)
-        adv = self.advantages(self.critic(critic_name, returns, tag), returns, choice["estimator"], choice["normalize"])
+        adv = self.advantages(self.critic(critic_name, returns), returns, choice["estimator"], choice["normalize"])
         if method == "awr":
             return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", awr_flags(choice["beta"]), "weighted_act")
         return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", ["--policy.indicator_dropout=0.3"], "recap_act")
@@ -253,7 +255,7 @@ def prepare(cell: Cell, arms: list[str]) -> None:
     arms), so that a cell need not wait idle for the development run."""
     returns = cell.returns(cell.buffer())
     for name in critic_names(arms):
-        cell.critic(name, returns, "r1")
+        cell.critic(name, returns)
     for arm in ("bc", "filtered_bc"):
         if arm in arms:
             cell.evaluate(cell.arm(arm, cell.buffer(), {}, "r1"), f"{arm}_r1")
@@ -268,7 +270,7 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
     if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
         returns = cell.returns(cell.buffer())
         for name in critic_names(arms):
-            cell.advantages(cell.critic(name, returns, "r1"), returns, choice["estimator"], choice["normalize"])
+            cell.advantages(cell.critic(name, returns), returns, choice["estimator"], choice["normalize"])
 
     def one(arm: str) -> list[bool]:
         buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
@@ -327,7 +329,7 @@ def select_estimator(cell: Cell) -> dict:
     if record_file.is_file():
         return json.loads(record_file.read_text())
     returns = cell.returns(cell.buffer())
-    critics = {name: cell.critic(name, returns, "r1") for name in CRITICS}
+    critics = {name: cell.critic(name, returns) for name in CRITICS}
     for critic in critics.values():  # the previous benchmark's estimator, for the phase analysis
         cell.advantages(critic, returns, "n10", "per_task")
 
@@ -557,7 +559,7 @@ def main() -> None:
         table = report(results, args.arms)
         phases = dict(previous.get("phases_dev_n10", {}))  # kept when the development run's outputs are gone
         for name in CRITICS:
-            adv = dev.root / f"adv_critic_{name}_r1_n10_per_task"
+            adv = dev.root / f"adv_critic_{name}_on_round0_n10_per_task"
             if done(adv):
                 phases[name] = phase_weights(adv)
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None

@@ -221,8 +221,8 @@ def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantage
         def returns(self, buffer):
             return buffer
 
-        def critic(self, name, returns, tag):
-            return Path(f"critic_{name}_{tag}")
+        def critic(self, name, returns):
+            return Path(f"critic_{name}_on_{returns.name}")
 
         def advantages(self, critic, returns, estimator, normalize):
             with lock:
@@ -240,6 +240,43 @@ def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantage
     out = offpolicy.run_round(Fake("t", 0, {}, tmp_path), arms, 1, {"estimator": "mc", "normalize": "per_task"}, jobs=3)
     assert list(out) == arms and out["awr_wcm"] == [True, True] and out["bc"] == [False, True]
     # One labelling per critic, all before any arm trains (AWR and RECAP of WCM share it).
-    assert calls[:2] == [("adv", "critic_wcm_r1", "mc"), ("adv", "critic_single_frame_r1", "mc")]
+    assert calls[:2] == [("adv", "critic_wcm_on_round0", "mc"), ("adv", "critic_single_frame_on_round0", "mc")]
     assert sorted(c[1] for c in calls[2:]) == sorted(arms) and all(c[0] == "arm" for c in calls[2:])
     assert json.loads((tmp_path / "result_r1.json").read_text()) == out
+
+
+def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts(offpolicy, tmp_path, monkeypatch):
+    """Round 2's AWR and RECAP arms of one critic have different buffers (each holds its own round-1
+    policy's rollouts): each must get a critic trained on its buffer and advantages labelled on it.
+    In round 1 they share the buffer, so they share one critic and one labelling."""
+    ran = []
+
+    def fake_run(cmd, log):  # what each tool would leave behind, so that the next step finds it
+        flags = dict(a.removeprefix("--").split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
+        tool = Path(cmd[0]).name + (f" {cmd[1]}" if Path(cmd[0]).name == "lerobot-wcm" else "")
+        ran.append((tool, flags.get("dataset.root"), flags.get("critic"), Path(flags["output_dir"]).name))
+        out = Path(flags["output_dir"])
+        (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+        (out / "meta").mkdir()
+        (out / "meta" / "info.json").write_text("{}")
+
+    monkeypatch.setattr(offpolicy, "run", fake_run)
+    cell = offpolicy.Cell.under(tmp_path, "t", 0, {"critic_steps": 4, "policy_steps": 4})
+    choice = {"estimator": "mc", "normalize": "per_task", "beta": 1.0}
+    data = cell.root / "data"
+
+    def steps(tool):
+        return [r for r in ran if r[0] == tool]
+
+    for arm in ("awr_wcm", "recap_wcm"):
+        cell.arm(arm, data / "round0", choice, "r1")
+    assert len(steps("lerobot-wcm label-advantages")) == 1  # shared in round 1
+    ran.clear()
+    for arm in ("awr_wcm", "recap_wcm"):
+        cell.arm(arm, data / f"round1_{arm}", choice, "r2")
+    critics = [(root, out) for _, root, _, out in steps("lerobot-train") if out.startswith("critic_")]
+    assert critics == [(str(data / f"round1_{arm}_returns"), f"critic_wcm_on_round1_{arm}") for arm in ("awr_wcm", "recap_wcm")]
+    labels = [(root, Path(critic).name) for _, root, critic, _ in steps("lerobot-wcm label-advantages")]
+    assert labels == [(str(data / f"round1_{arm}_returns"), f"critic_wcm_on_round1_{arm}") for arm in ("awr_wcm", "recap_wcm")]
+    policies = {out: Path(root).name for _, root, _, out in steps("lerobot-train") if out.startswith("policy_")}
+    assert policies == {f"policy_{arm}_r2": f"adv_critic_wcm_on_round1_{arm}_mc_per_task" for arm in ("awr_wcm", "recap_wcm")}
