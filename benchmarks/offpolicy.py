@@ -40,11 +40,12 @@ policy succeeds in [0.1, 0.9] of its 30 rollouts (room to improve, and to fail);
 the development task, the next three are reported. On drawer-open and button-press (the previous
 benchmark's and the on-policy one's tasks) this SFT policy already succeeds in every rollout.
 
-Every step is resumable (finished steps are kept under ``--out_dir``; a cell's result file marks it
-done) and ``--json`` is rewritten as each cell-round finishes, with every seed's per-episode successes.
+Every step is resumable (finished steps are kept under ``--out_dir``; a cell-round's result file marks
+the arms it holds done) and ``--json`` is rewritten as each cell-round finishes, with every seed's per-episode successes.
 The ``--json`` of an earlier run with the same settings is also a resume point when its ``--out_dir``
 is gone (another machine, a fresh checkout): its recorded cells and development selection are not
-run again. A cell with only some rounds recorded and its policies gone runs again whole, and its new
+run again. A cell with only some rounds (or some arms of a round) recorded, and the policies those
+build on gone, runs again whole, and its new
 results replace the recorded ones: training is bit-reproducible on one machine but not across
 machines (measured: the same commands gave other policies in another session), so a round 2 built on
 retrained round-1 policies would not follow from the recorded round 1. Cells run whole, all rounds in
@@ -140,7 +141,7 @@ class Cell:
         return self.logs / f"{name}.log"
 
     def result(self, r: int) -> Path:
-        """Round `r`'s per-episode successes of every arm: a round is recorded once this file exists."""
+        """Round `r`'s per-episode successes of each arm: the arms it holds are recorded."""
         return self.root / f"result_r{r}.json"
 
     def policy(self, name: str) -> Path:
@@ -263,13 +264,15 @@ def prepare(cell: Cell, arms: list[str]) -> None:
 
 def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) -> dict[str, list[bool]]:
     """Round `r` of every arm (round r > 1 needs round r - 1's policies), `jobs` arms side by side;
-    returns {arm: per-episode successes}."""
+    returns {arm: per-episode successes}. Arms the round's result file already holds are not run again."""
     result_file = cell.result(r)
-    if result_file.is_file():
-        return json.loads(result_file.read_text())
+    recorded = json.loads(result_file.read_text()) if result_file.is_file() else {}
+    missing = [arm for arm in arms if arm not in recorded]
+    if not missing:
+        return recorded
     if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
         returns = cell.returns(cell.buffer())
-        for name in critic_names(arms):
+        for name in critic_names(missing):
             cell.advantages(cell.critic(name, returns), returns, choice["estimator"], choice["normalize"])
 
     def one(arm: str) -> list[bool]:
@@ -284,7 +287,8 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
         return success
 
     with ThreadPoolExecutor(max(jobs, 1)) as pool:  # each arm's later steps write only its own folders
-        out = dict(zip(arms, pool.map(one, arms)))
+        out = {**recorded, **dict(zip(missing, pool.map(one, missing)))}
+    out = {arm: out[arm] for arm in [*arms, *(a for a in recorded if a not in arms)]}
     write_json_atomic(result_file, out)
     return out
 
@@ -310,16 +314,23 @@ def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
 
 
 def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
-    """Forget a partly recorded cell's results when its last recorded round's policies are gone
-    (module docstring: retrained policies are another draw); returns whether it did."""
-    recorded = [cell.result(r) for r in range(1, rounds + 1) if cell.result(r).is_file()]
-    if not 0 < len(recorded) < rounds:
+    """Forget a partly recorded cell's results when what its unrecorded arm-rounds build on is gone
+    (module docstring: retrained policies are another draw); returns whether it did.
+
+    A cell is partly recorded when some of its rounds, or some arms of a round, are not in its result
+    files. The first such round r needs, for each arm it lacks, that arm's round r - 1 policy (the
+    round-0 buffer when r = 1)."""
+    recorded = {r: json.loads(cell.result(r).read_text()) for r in range(1, rounds + 1) if cell.result(r).is_file()}
+    gaps = [r for r in range(1, rounds + 1) if any(arm not in recorded.get(r, {}) for arm in arms)]
+    if not recorded or not gaps:
         return False
-    last = len(recorded)
-    if all(cell.policy(f"{arm}_r{last}").is_dir() for arm in arms):
+    r = gaps[0]
+    lacking = [arm for arm in arms if arm not in recorded.get(r, {})]
+    needs = [cell.root / "data" / "round0" / "meta"] if r == 1 else [cell.policy(f"{arm}_r{r - 1}") for arm in lacking]
+    if all(path.is_dir() for path in needs):
         return False
-    for f in recorded:
-        f.unlink()
+    for r in recorded:
+        cell.result(r).unlink()
     return True
 
 
@@ -444,8 +455,10 @@ def markdown(payload: dict, arms: list[str]) -> str:
                   "|---" * (len(names) + 2) + "|"]  # fmt: skip
         for arm in arms:
             pooled = {f"{t}/{s}": c[r][arm] for t in names for s, c in results[t].items() if r in c and arm in c[r]}
+            if not pooled:  # no cell recorded this arm in this round
+                continue
             row = [cell(tasks[t][arm]) if arm in tasks[t] else "" for t in names]
-            lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled)) if pooled else ''} |")
+            lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled))} |")
     for r, pairs in ranking(results).items():
         title = f"**The goal's order, round {r}** (success difference over the cells where both arms finished; 95% paired hierarchical bootstrap)"
         lines += [f"\n{title}\n", "| pair | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]

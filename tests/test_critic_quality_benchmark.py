@@ -6,6 +6,7 @@ import json
 import shutil
 import threading
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -172,8 +173,9 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
         offpolicy.restore(previous, {**settings, "seeds": [0]}, tmp_path, dev)
     # Of 2 rounds only round 1 is recorded, and its policies are gone: the cell must run again whole
     # (retrained round-1 policies are another draw); with them on disk, or all rounds recorded, it stays.
+    offpolicy.write_json_atomic(cell.result(1), {"bc": [True, False], "awr_wcm": [False, False]})
     for arm in ("bc", "awr_wcm"):
-        (cell.root / f"policy_{arm}_r1" / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+        cell.policy(f"{arm}_r1").mkdir(parents=True)
     assert not offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)
     assert not offpolicy.drop_stale_rounds(cell, ["bc"], rounds=1)
     assert (cell.root / "result_r1.json").is_file()
@@ -211,10 +213,14 @@ def test_stored_results_carry_sample_stds():
         assert r["success_std"] == pytest.approx(np.std(list(r["per_seed"].values()), ddof=1))
 
 
-def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(offpolicy, tmp_path):
-    calls, lock = [], threading.Lock()
+@pytest.fixture
+def fake_cell(offpolicy):
+    """A Cell class that records its steps in `Fake.calls` instead of running them."""
+    lock = threading.Lock()
 
-    class Fake(offpolicy.Cell):  # records the steps instead of running them
+    class Fake(offpolicy.Cell):
+        calls: ClassVar[list] = []  # a new class, so a new list, per test
+
         def buffer(self):
             return self.root / "data" / "round0"
 
@@ -226,23 +232,57 @@ def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantage
 
         def advantages(self, critic, returns, estimator, normalize):
             with lock:
-                calls.append(("adv", critic.name, estimator))
+                self.calls.append(("adv", critic.name, estimator))
 
         def arm(self, arm, buffer, choice, tag):
             with lock:
-                calls.append(("arm", arm, tag))
+                self.calls.append(("arm", arm, tag))
             return Path(arm)
 
         def evaluate(self, policy, name):
             return [name.startswith("awr"), True]
 
+    return Fake
+
+
+def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(offpolicy, fake_cell, tmp_path):
+    calls = fake_cell.calls
     arms = ["bc", "awr_wcm", "recap_wcm", "awr_single_frame"]
-    out = offpolicy.run_round(Fake("t", 0, {}, tmp_path), arms, 1, {"estimator": "mc", "normalize": "per_task"}, jobs=3)
+    out = offpolicy.run_round(fake_cell("t", 0, {}, tmp_path), arms, 1, {"estimator": "mc", "normalize": "per_task"}, jobs=3)
     assert list(out) == arms and out["awr_wcm"] == [True, True] and out["bc"] == [False, True]
     # One labelling per critic, all before any arm trains (AWR and RECAP of WCM share it).
     assert calls[:2] == [("adv", "critic_wcm_on_round0", "mc"), ("adv", "critic_single_frame_on_round0", "mc")]
     assert sorted(c[1] for c in calls[2:]) == sorted(arms) and all(c[0] == "arm" for c in calls[2:])
     assert json.loads((tmp_path / "result_r1.json").read_text()) == out
+
+
+def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy, fake_cell, tmp_path):
+    """A result file that lacks arms (e.g. results found invalid and removed) is completed, not
+    rerun; a cell whose lacking arms have lost what they build on runs again whole."""
+    cell = fake_cell("t", 0, {}, tmp_path)
+    choice = {"estimator": "mc", "normalize": "per_task"}
+    offpolicy.write_json_atomic(cell.result(1), {"bc": [False, False], "extra": [True]})
+    out = offpolicy.run_round(cell, ["awr_wcm", "bc"], 1, choice)
+    assert out == {"awr_wcm": [True, True], "bc": [False, False], "extra": [True]}  # the recorded arms are kept as is
+    assert list(out) == ["awr_wcm", "bc", "extra"]
+    assert fake_cell.calls == [("adv", "critic_wcm_on_round0", "mc"), ("arm", "awr_wcm", "r1")]
+    assert json.loads(cell.result(1).read_text()) == out
+    fake_cell.calls.clear()
+    assert offpolicy.run_round(cell, ["awr_wcm", "bc"], 1, choice) == out and fake_cell.calls == []
+
+    arms = ["bc", "awr_wcm"]
+    offpolicy.write_json_atomic(cell.result(2), {"bc": [True, True]})  # round 2 lacks awr_wcm
+    assert not offpolicy.drop_stale_rounds(cell, ["bc"], rounds=2)  # whole for these arms
+    cell.policy("awr_wcm_r1").mkdir(parents=True)
+    assert not offpolicy.drop_stale_rounds(cell, arms, rounds=2)  # its round-1 policy is there
+    shutil.rmtree(cell.root / "policy_awr_wcm_r1")
+    assert offpolicy.drop_stale_rounds(cell, arms, rounds=2)
+    assert not cell.result(1).exists() and not cell.result(2).exists()
+    offpolicy.write_json_atomic(cell.result(1), {"bc": [True]})  # round 1 lacks an arm: needs the round-0 buffer
+    (cell.root / "data" / "round0" / "meta").mkdir(parents=True)
+    assert not offpolicy.drop_stale_rounds(cell, arms, rounds=1)
+    shutil.rmtree(cell.root / "data" / "round0")
+    assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and not cell.result(1).exists()
 
 
 def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts(offpolicy, tmp_path, monkeypatch):
@@ -280,3 +320,12 @@ def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts
     assert labels == [(str(data / f"round1_{arm}_returns"), f"critic_wcm_on_round1_{arm}") for arm in ("awr_wcm", "recap_wcm")]
     policies = {out: Path(root).name for _, root, _, out in steps("lerobot-train") if out.startswith("policy_")}
     assert policies == {f"policy_{arm}_r2": f"adv_critic_wcm_on_round1_{arm}_mc_per_task" for arm in ("awr_wcm", "recap_wcm")}
+
+
+def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
+    results = {"a": {"0": {"1": {"bc": [True, False], "awr_wcm": [True, True]}, "2": {"bc": [False, False]}}}}
+    text = offpolicy.markdown({"per_episode": results, "table": offpolicy.report(results, ["bc", "awr_wcm"])}, ["bc", "awr_wcm"])
+    round1, round2 = text.split("**Round 2**")[0], text.split("**Round 2**")[1].split("**The goal")[0]
+    assert "| bc | 0.50 [0.09, 0.91] | 0.50 [0.09, 0.91] |" in round1 and "| awr_wcm | 1.00" in round1
+    assert "| bc | 0.00" in round2 and "awr_wcm" not in round2  # no empty row for an arm round 2 lacks
+    assert "| awr_wcm - awr_lambda0" not in text and "| filtered_bc - bc" not in text  # pairs need both arms
