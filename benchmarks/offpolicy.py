@@ -491,15 +491,16 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None) -> No
         ax.set_title("the goal's order, pair by pair", fontsize=9)
         ax.legend(fontsize=7)
     for ax, task in zip(axes[0], tasks, strict=False):
+        names = list(dict.fromkeys(a for r in rounds for a in table[r].get(task, {})))  # a round may lack arms
         for j, r in enumerate(rounds):
             rows = table[r].get(task, {})
-            names = list(rows)
-            x = np.arange(len(names)) + 0.38 * j
-            mean = np.array([rows[a]["success_mean"] for a in names])
-            lo = mean - np.array([rows[a]["wilson95"][0] for a in names])
-            hi = np.array([rows[a]["wilson95"][1] for a in names]) - mean
+            present = [a for a in names if a in rows]
+            x = np.array([names.index(a) for a in present]) + 0.38 * j
+            mean = np.array([rows[a]["success_mean"] for a in present])
+            lo = mean - np.array([rows[a]["wilson95"][0] for a in present])
+            hi = np.array([rows[a]["wilson95"][1] for a in present]) - mean
             ax.bar(x, mean, 0.36, yerr=[lo, hi], capsize=2, label=f"round {r}")
-            ax.set_xticks(np.arange(len(names)) + 0.19 * (len(rounds) - 1), names, rotation=60, ha="right", fontsize=7)
+        ax.set_xticks(np.arange(len(names)) + 0.19 * (len(rounds) - 1), names, rotation=60, ha="right", fontsize=7)
         ax.set_ylim(0, 1.05)
         ax.set_title(f"{task} (95% Wilson)", fontsize=9)
         ax.legend(fontsize=7)

@@ -329,3 +329,16 @@ def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
     assert "| bc | 0.50 [0.09, 0.91] | 0.50 [0.09, 0.91] |" in round1 and "| awr_wcm | 1.00" in round1
     assert "| bc | 0.00" in round2 and "awr_wcm" not in round2  # no empty row for an arm round 2 lacks
     assert "| awr_wcm - awr_lambda0" not in text and "| filtered_bc - bc" not in text  # pairs need both arms
+
+
+def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_path):
+    results = {"a": {"0": {"1": {"bc": [True, False], "recap_wcm": [True, True]}, "2": {"bc": [False, False]}}}}
+    offpolicy.plot(offpolicy.report(results, ["bc", "recap_wcm"]), {}, tmp_path / "p.png")
+    from lerobot_wcm.evaluation.plots import pyplot
+
+    fig = pyplot().gcf()
+    assert (tmp_path / "p.png").stat().st_size > 0
+    assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["bc", "recap_wcm"]
+    bars = [[(round(b.get_x() + b.get_width() / 2, 2), b.get_height()) for b in c] for c in fig.axes[0].containers if hasattr(c, "patches")]
+    assert bars == [[(0.0, 0.5), (1.0, 1.0)], [(0.38, 0.0)]]  # round 2's bar sits beside bc's, under its label
+    pyplot().close(fig)
