@@ -341,8 +341,8 @@ def select_estimator(cell: Cell) -> dict:
         return json.loads(record_file.read_text())
     returns = cell.returns(cell.buffer())
     critics = {name: cell.critic(name, returns) for name in CRITICS}
-    for critic in critics.values():  # the previous benchmark's estimator, for the phase analysis
-        cell.advantages(critic, returns, "n10", "per_task")
+    # The previous benchmark's estimator, for the phase analysis (the WCM-AWR failure, tested).
+    phases = {name: phase_weights(cell.advantages(critic, returns, "n10", "per_task")) for name, critic in critics.items()}
 
     def score(est: str, norm: str, beta: float) -> list[bool]:
         name = f"dev_awr_wcm_{est}_{norm}" + ("" if beta == 1.0 else f"_beta{beta}")
@@ -359,7 +359,7 @@ def select_estimator(cell: Cell) -> dict:
     record = {"task": cell.task, "seed": cell.seed,
               "stage1_estimators_at_beta1": {k: {"success_rate": float(np.mean(v)), "successes": v} for k, v in stage1.items()},
               "stage2_betas": {k: {"success_rate": float(np.mean(v)), "successes": v} for k, v in stage2.items()},
-              "choice": {"estimator": est, "normalize": norm, "beta": beta}}  # fmt: skip
+              "choice": {"estimator": est, "normalize": norm, "beta": beta}, "phases_n10": phases}  # fmt: skip
     write_json_atomic(record_file, record)
     return record
 
@@ -571,12 +571,9 @@ def main() -> None:
 
     def write() -> None:
         table = report(results, args.arms)
-        phases = dict(previous.get("phases_dev_n10", {}))  # kept when the development run's outputs are gone
-        for name in CRITICS:
-            adv = dev.root / f"adv_critic_{name}_on_round0_n10_per_task"
-            if done(adv):
-                phases[name] = phase_weights(adv)
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
+        # A selection restored from an earlier --json predates its phases_n10 record: keep that run's.
+        phases = (selection or {}).get("phases_n10", previous.get("phases_dev_n10", {}))
         payload = {"settings": settings, "selection": selection, "phases_dev_n10": phases, "table": table,
                    "ranking": ranking(results), "per_episode": results}  # fmt: skip
         if args.json:

@@ -342,3 +342,23 @@ def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_
     bars = [[(round(b.get_x() + b.get_width() / 2, 2), b.get_height()) for b in c] for c in fig.axes[0].containers if hasattr(c, "patches")]
     assert bars == [[(0.0, 0.5), (1.0, 1.0)], [(0.38, 0.0)]]  # round 2's bar sits beside bc's, under its label
     pyplot().close(fig)
+
+
+def test_offpolicy_phase_weights_bin_each_success_by_quarter_as_awr_weighs_it(offpolicy, tmp_path):
+    import pandas as pd
+
+    adv = [4, 4, 3, 3, 2, 2, 0, 0] + [-1] * 4  # a success of 8 frames, then a failure of 4
+    frames = pd.DataFrame({"advantage": [np.array([a], np.float32) for a in adv],
+                           "next.success": [np.array([i == 7]) for i in range(12)],
+                           "episode_kind": [np.array([0])] * 12, "episode_index": [0] * 8 + [1] * 4,
+                           "frame_index": [*range(8), *range(4)]})  # fmt: skip
+    (tmp_path / "data" / "chunk-000").mkdir(parents=True)
+    frames.to_parquet(tmp_path / "data" / "chunk-000" / "file-000.parquet")
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "stats.json").write_text(json.dumps({"advantage": {"mean": [1.0], "std": [0.5]}}))
+    out = offpolicy.phase_weights(tmp_path)
+    assert out["advantage"] == pytest.approx([4, 3, 2, 0])  # the raw advantage, by quarter of the success
+    std = (np.array([4, 3, 2, 0]) - 1.0) / 0.5  # AWR weighs the standardised one: min(exp(Â / 1), 20)
+    assert out["weight"] == pytest.approx(np.minimum(np.exp(std), 20), rel=1e-5)
+    wins = 2 * np.minimum(np.exp(std), 20).sum()
+    assert out["success_weight_share"] == pytest.approx(wins / (wins + 4 * np.exp(-4.0)), rel=1e-5)
