@@ -367,13 +367,12 @@ def select_estimator(cell: Cell) -> dict:
 def phase_weights(adv_root: Path, bins: int = 4) -> dict:
     """Mean advantage and AWR weight by phase (quarters of each success episode's length), as
     lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats)."""
-    import pandas as pd
     import torch
 
     from lerobot_wcm.constants import ADVANTAGE_KEY, EPISODE_KIND_KEY, SUCCESS_KEY
     from lerobot_wcm.rl.awr import AWR_DEFAULTS, awr_weights
 
-    frames = pd.concat(pd.read_parquet(p) for p in sorted((adv_root / "data").glob("*/*.parquet")))
+    frames = advantage_frames(adv_root)
     stats = json.loads((adv_root / "meta" / "stats.json").read_text())[ADVANTAGE_KEY]
     adv = np.stack(frames[ADVANTAGE_KEY].to_numpy()).reshape(-1)
     std_adv = (adv - stats["mean"][0]) / stats["std"][0]
@@ -385,7 +384,29 @@ def phase_weights(adv_root: Path, bins: int = 4) -> dict:
     wins = frames[frames.groupby("episode_index")["success"].transform("max").astype(bool)]
     by_phase = wins.groupby("phase")[["adv", "weight"]].mean()
     return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
-            "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum())}  # fmt: skip
+            "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum()),
+            "success_frame_share": len(wins) / len(frames)}  # fmt: skip
+
+
+def advantage_frames(adv_root: Path):
+    """An advantage-labelled dataset's frames, in file order."""
+    import pandas as pd
+
+    return pd.concat(pd.read_parquet(p) for p in sorted((adv_root / "data").glob("*/*.parquet")))
+
+
+def advantage_correlations(adv_roots: list[Path]) -> dict[str, float]:
+    """Pearson correlation of the advantages of every pair of folders labelled on one buffer."""
+    from lerobot_wcm.constants import ADVANTAGE_KEY
+
+    frames = {root: advantage_frames(root) for root in adv_roots}
+    first = next(iter(frames.values()))[["episode_index", "frame_index"]].to_numpy()
+    for root, f in frames.items():
+        if not np.array_equal(f[["episode_index", "frame_index"]].to_numpy(), first):
+            raise ValueError(f"{root} labels other frames than {adv_roots[0]}: compare folders of one buffer")
+    adv = {root: np.stack(f[ADVANTAGE_KEY].to_numpy()).reshape(-1) for root, f in frames.items()}
+    return {f"{a.name} ~ {b.name}": float(np.corrcoef(adv[a], adv[b])[0, 1])
+            for i, a in enumerate(adv_roots) for b in adv_roots[i + 1:]}  # fmt: skip
 
 
 def screen(cell: Cell) -> dict:
@@ -536,7 +557,13 @@ def main() -> None:
     parser.add_argument("--screen", nargs="+", metavar="TASK",
                         help="only build seed 0's round-0 buffer of these tasks and print its SFT policy's success")
     parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
+    parser.add_argument("--phases", nargs="+", type=Path, metavar="ADV_DIR",
+                        help="print the phase analysis of these advantage folders (one buffer) and the correlations of their advantages, and exit")  # fmt: skip
     args = parser.parse_args()
+    if args.phases:
+        print(json.dumps({"phases": {str(d): phase_weights(d) for d in args.phases},
+                          "correlations": advantage_correlations(args.phases)}, indent=1))  # fmt: skip
+        return
     if args.markdown:
         print(markdown(json.loads(args.json.read_text()), args.arms))
         return

@@ -344,21 +344,37 @@ def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_
     pyplot().close(fig)
 
 
-def test_offpolicy_phase_weights_bin_each_success_by_quarter_as_awr_weighs_it(offpolicy, tmp_path):
+def write_advantages(root, adv, frame_index=None):
+    """A two-episode advantage dataset as label-advantages writes it: a success of 8 frames, then a failure of 4."""
     import pandas as pd
 
-    adv = [4, 4, 3, 3, 2, 2, 0, 0] + [-1] * 4  # a success of 8 frames, then a failure of 4
     frames = pd.DataFrame({"advantage": [np.array([a], np.float32) for a in adv],
                            "next.success": [np.array([i == 7]) for i in range(12)],
                            "episode_kind": [np.array([0])] * 12, "episode_index": [0] * 8 + [1] * 4,
-                           "frame_index": [*range(8), *range(4)]})  # fmt: skip
-    (tmp_path / "data" / "chunk-000").mkdir(parents=True)
-    frames.to_parquet(tmp_path / "data" / "chunk-000" / "file-000.parquet")
-    (tmp_path / "meta").mkdir()
-    (tmp_path / "meta" / "stats.json").write_text(json.dumps({"advantage": {"mean": [1.0], "std": [0.5]}}))
-    out = offpolicy.phase_weights(tmp_path)
+                           "frame_index": frame_index or [*range(8), *range(4)]})  # fmt: skip
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    frames.to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
+    (root / "meta").mkdir()
+    (root / "meta" / "stats.json").write_text(json.dumps({"advantage": {"mean": [1.0], "std": [0.5]}}))
+    return root
+
+
+def test_offpolicy_phase_weights_bin_each_success_by_quarter_as_awr_weighs_it(offpolicy, tmp_path):
+    out = offpolicy.phase_weights(write_advantages(tmp_path, [4, 4, 3, 3, 2, 2, 0, 0] + [-1] * 4))
     assert out["advantage"] == pytest.approx([4, 3, 2, 0])  # the raw advantage, by quarter of the success
     std = (np.array([4, 3, 2, 0]) - 1.0) / 0.5  # AWR weighs the standardised one: min(exp(Â / 1), 20)
     assert out["weight"] == pytest.approx(np.minimum(np.exp(std), 20), rel=1e-5)
     wins = 2 * np.minimum(np.exp(std), 20).sum()
     assert out["success_weight_share"] == pytest.approx(wins / (wins + 4 * np.exp(-4.0)), rel=1e-5)
+    assert out["success_frame_share"] == pytest.approx(8 / 12)
+
+
+def test_offpolicy_advantage_correlations_pair_folders_of_one_buffer_only(offpolicy, tmp_path):
+    adv = np.arange(12.0)
+    a = write_advantages(tmp_path / "a", adv)
+    b = write_advantages(tmp_path / "b", 3 * adv + 1)
+    c = write_advantages(tmp_path / "c", adv[::-1])
+    assert offpolicy.advantage_correlations([a, b, c]) == pytest.approx({"a ~ b": 1.0, "a ~ c": -1.0, "b ~ c": -1.0})
+    other = write_advantages(tmp_path / "other", adv, frame_index=[*range(1, 9), *range(4)])
+    with pytest.raises(ValueError, match="labels other frames than .*one buffer"):
+        offpolicy.advantage_correlations([a, other])
