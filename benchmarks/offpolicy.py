@@ -400,7 +400,7 @@ def advantage_correlations(adv_roots: list[Path]) -> dict[str, float]:
     from lerobot_wcm.constants import ADVANTAGE_KEY
 
     frames = {root: advantage_frames(root) for root in adv_roots}
-    first = next(iter(frames.values()))[["episode_index", "frame_index"]].to_numpy()
+    first = frames[adv_roots[0]][["episode_index", "frame_index"]].to_numpy()
     for root, f in frames.items():
         if not np.array_equal(f[["episode_index", "frame_index"]].to_numpy(), first):
             raise ValueError(f"{root} labels other frames than {adv_roots[0]}: compare folders of one buffer")
