@@ -366,26 +366,38 @@ def select_estimator(cell: Cell) -> dict:
 
 def phase_weights(adv_root: Path, bins: int = 4) -> dict:
     """Mean advantage and AWR weight by phase (quarters of each success episode's length), as
-    lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats)."""
+    lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats), the
+    successes' shares of frames and of weight, the effective share of frames the weights leave, and
+    each episode kind and outcome's shares of frames and weight and mean standardised advantage."""
     import torch
 
     from lerobot_wcm.constants import ADVANTAGE_KEY, EPISODE_KIND_KEY, SUCCESS_KEY
+    from lerobot_wcm.evaluation.values import episode_kind_name
     from lerobot_wcm.rl.awr import AWR_DEFAULTS, awr_weights
 
     frames = advantage_frames(adv_root)
     stats = json.loads((adv_root / "meta" / "stats.json").read_text())[ADVANTAGE_KEY]
     adv = np.stack(frames[ADVANTAGE_KEY].to_numpy()).reshape(-1)
     std_adv = (adv - stats["mean"][0]) / stats["std"][0]
-    frames = frames.assign(adv=adv, weight=awr_weights(torch.as_tensor(std_adv), **AWR_DEFAULTS).numpy(),
+    frames = frames.assign(adv=adv, std_adv=std_adv, weight=awr_weights(torch.as_tensor(std_adv), **AWR_DEFAULTS).numpy(),
                            success=np.stack(frames[SUCCESS_KEY].to_numpy()).reshape(-1),
                            kind=np.stack(frames[EPISODE_KIND_KEY].to_numpy()).reshape(-1))  # fmt: skip
     ep = frames.groupby("episode_index")
     frames["phase"] = np.minimum((ep.cumcount() / ep["frame_index"].transform("size") * bins).astype(int), bins - 1)
-    wins = frames[frames.groupby("episode_index")["success"].transform("max").astype(bool)]
+    won = frames.groupby("episode_index")["success"].transform("max").astype(bool)
+    wins = frames[won]
     by_phase = wins.groupby("phase")[["adv", "weight"]].mean()
+    # Where the weight goes, by episode kind and outcome ("noisy/failure": failed noisy demos).
+    group = [f"{episode_kind_name(int(k), int(e))}/{'success' if w else 'failure'}"
+             for k, e, w in zip(frames["kind"], frames["episode_index"], won, strict=True)]  # fmt: skip
+    shares = frames.groupby(group).agg(n=("weight", "size"), w=("weight", "sum"), a=("std_adv", "mean"))
     return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
             "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum()),
-            "success_frame_share": len(wins) / len(frames)}  # fmt: skip
+            "success_frame_share": len(wins) / len(frames),
+            # Kish's effective sample size over the frames: the share of the buffer AWR in effect trains on.
+            "effective_frame_share": float(frames["weight"].sum() ** 2 / (frames["weight"] ** 2).sum() / len(frames)),
+            "by_kind": {g: {"frame_share": int(n) / len(frames), "weight_share": float(w / frames["weight"].sum()),
+                            "standardised_advantage": float(a)} for g, (n, w, a) in shares.iterrows()}}  # fmt: skip
 
 
 def advantage_frames(adv_root: Path):
@@ -558,7 +570,7 @@ def main() -> None:
                         help="only build seed 0's round-0 buffer of these tasks and print its SFT policy's success")
     parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
     parser.add_argument("--phases", nargs="+", type=Path, metavar="ADV_DIR",
-                        help="print the phase analysis of these advantage folders (one buffer) and the correlations of their advantages, and exit")  # fmt: skip
+                        help="print the phase analysis of these advantage folders (one buffer: AWR weight by phase of the successes, by episode kind, effective share of frames) and the correlations of their advantages, and exit")  # fmt: skip
     args = parser.parse_args()
     if args.phases:
         print(json.dumps({"phases": {str(d): phase_weights(d) for d in args.phases},

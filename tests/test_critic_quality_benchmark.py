@@ -350,7 +350,7 @@ def write_advantages(root, adv, frame_index=None):
 
     frames = pd.DataFrame({"advantage": [np.array([a], np.float32) for a in adv],
                            "next.success": [np.array([i == 7]) for i in range(12)],
-                           "episode_kind": [np.array([0])] * 12, "episode_index": [0] * 8 + [1] * 4,
+                           "episode_kind": [np.array([0])] * 8 + [np.array([1])] * 4, "episode_index": [0] * 8 + [1] * 4,
                            "frame_index": frame_index or [*range(8), *range(4)]})  # fmt: skip
     (root / "data" / "chunk-000").mkdir(parents=True)
     frames.to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
@@ -367,6 +367,13 @@ def test_offpolicy_phase_weights_bin_each_success_by_quarter_as_awr_weighs_it(of
     wins = 2 * np.minimum(np.exp(std), 20).sum()
     assert out["success_weight_share"] == pytest.approx(wins / (wins + 4 * np.exp(-4.0)), rel=1e-5)
     assert out["success_frame_share"] == pytest.approx(8 / 12)
+    w = np.r_[np.repeat(np.minimum(np.exp(std), 20), 2), [np.exp(-4.0)] * 4]  # every frame's weight
+    assert out["effective_frame_share"] == pytest.approx(w.sum() ** 2 / (w**2).sum() / 12, rel=1e-5)
+    assert 0 < out["effective_frame_share"] < 8 / 12  # uneven weights leave fewer frames than the successes
+    assert out["by_kind"] == {"success/success": {"frame_share": pytest.approx(8 / 12), "weight_share": pytest.approx(w[:8].sum() / w.sum(), rel=1e-5),
+                                                  "standardised_advantage": pytest.approx(std.mean())},
+                              "near_success/failure": {"frame_share": pytest.approx(4 / 12), "weight_share": pytest.approx(w[8:].sum() / w.sum(), rel=1e-5),
+                                                       "standardised_advantage": pytest.approx(-4.0)}}  # fmt: skip
 
 
 def test_offpolicy_advantage_correlations_pair_folders_of_one_buffer_only(offpolicy, tmp_path):
