@@ -384,19 +384,20 @@ def phase_weights(adv_root: Path, bins: int = 4) -> dict:
                            kind=np.stack(frames[EPISODE_KIND_KEY].to_numpy()).reshape(-1))  # fmt: skip
     ep = frames.groupby("episode_index")
     frames["phase"] = np.minimum((ep.cumcount() / ep["frame_index"].transform("size") * bins).astype(int), bins - 1)
-    won = frames.groupby("episode_index")["success"].transform("max").astype(bool)
+    won = ep["success"].transform("max").astype(bool)
     wins = frames[won]
     by_phase = wins.groupby("phase")[["adv", "weight"]].mean()
     # Where the weight goes, by episode kind and outcome ("noisy/failure": failed noisy demos).
     group = [f"{episode_kind_name(int(k), int(e))}/{'success' if w else 'failure'}"
              for k, e, w in zip(frames["kind"], frames["episode_index"], won, strict=True)]  # fmt: skip
     shares = frames.groupby(group).agg(n=("weight", "size"), w=("weight", "sum"), a=("std_adv", "mean"))
+    total = frames["weight"].sum()
     return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
-            "success_weight_share": float(wins["weight"].sum() / frames["weight"].sum()),
+            "success_weight_share": float(wins["weight"].sum() / total),
             "success_frame_share": len(wins) / len(frames),
             # Kish's effective sample size over the frames: the share of the buffer AWR in effect trains on.
-            "effective_frame_share": float(frames["weight"].sum() ** 2 / (frames["weight"] ** 2).sum() / len(frames)),
-            "by_kind": {g: {"frame_share": int(n) / len(frames), "weight_share": float(w / frames["weight"].sum()),
+            "effective_frame_share": float(total**2 / (frames["weight"] ** 2).sum() / len(frames)),
+            "by_kind": {g: {"frame_share": int(n) / len(frames), "weight_share": float(w / total),
                             "standardised_advantage": float(a)} for g, (n, w, a) in shares.iterrows()}}  # fmt: skip
 
 
