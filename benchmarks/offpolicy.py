@@ -53,7 +53,9 @@ one job, so a stopped run loses only its unfinished cell-rounds. The
 report gives per task and arm the mean and sample std (ddof=1) over seeds and a 95% Wilson interval
 over all evaluation episodes, and for each adjacent pair of the order the issue hopes for
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
-(``ranking``: every arm of a cell is evaluated from the same resets). ``--jobs 2`` runs two cells
+(``ranking``: every arm of a cell is evaluated from the same resets), and for each arm the same
+interval on its round-to-round difference (``loop_gain``: does one more turn of the loop help?).
+``--jobs 2`` runs two cells
 side by side (one per core), ``--arm_jobs 2`` a cell's arms, and ``--cells TASK:SEED ...`` only
 those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
 README's tables from a results JSON.
@@ -442,33 +444,61 @@ def report(results: dict, arms: list[str]) -> dict:
     return table
 
 
+def cell_differences(results: dict, a: tuple[str, str], b: tuple[str, str]) -> dict[str, list[np.ndarray]]:
+    """Per task, the per-episode success of (round, arm) `a` minus `b` in each cell that holds both.
+    Tasks and seeds are sorted, so that the bootstrap's draws do not depend on the order cells finished."""
+    out = {}
+    for task, seeds in sorted(results.items()):
+        diffs = [np.array(c[a[0]][a[1]], float) - np.array(c[b[0]][b[1]], float)
+                 for _, c in sorted(seeds.items(), key=lambda kv: int(kv[0])) if a[1] in c.get(a[0], {}) and b[1] in c.get(b[0], {})]  # fmt: skip
+        if diffs:
+            out[task] = diffs
+    return out
+
+
+def paired_bootstrap(diffs: dict[str, list[np.ndarray]], rng: np.random.Generator, n_boot: int) -> dict:
+    """Mean of per-episode differences, one array per cell, grouped by task, with a 95% hierarchical
+    bootstrap: each task's seeds drawn with replacement (the tasks are the reported ones; the seeds
+    are what varies), then each drawn cell's episode indices, shared by both sides of the pair."""
+    boot = np.zeros(n_boot)
+    for d in map(np.stack, diffs.values()):  # (seeds, episodes) of one task
+        seeds, episodes = rng.integers(len(d), size=(n_boot, len(d), 1)), rng.integers(d.shape[1], size=(n_boot, *d.shape))
+        boot += d[seeds, episodes].mean(-1).sum(-1)
+    boot /= sum(len(d) for d in diffs.values())
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return {"diff": float(np.mean([x.mean() for d in diffs.values() for x in d])), "ci95": [float(lo), float(hi)],
+            "p_diff_gt_0": float((boot > 0).mean()), "cells": sum(len(d) for d in diffs.values())}  # fmt: skip
+
+
 def ranking(results: dict, pairs=GOAL_PAIRS, n_boot: int = 10_000, seed: int = 0) -> dict:
     """Per round and pair (a, b): success(a) - success(b) over the cells where both finished, with a
-    95% paired hierarchical bootstrap interval.
+    95% paired hierarchical bootstrap interval (`paired_bootstrap`).
 
     Every arm of a cell is evaluated from the same reset seeds, so episode i of `a` and of `b` is a
-    pair. A resample draws each task's seeds with replacement (the tasks are the reported ones; the
-    seeds are what varies), then each drawn cell's episode indices with replacement, shared by both
-    arms. With one seed per task the interval holds evaluation noise only.
+    pair. With one seed per task the interval holds evaluation noise only.
     """
     rng = np.random.default_rng(seed)
     out: dict = {}
     for r in sorted({r for cells in results.values() for c in cells.values() for r in c}):
         for a, b in pairs:
-            cells = {task: [np.array(c[r][a], float) - np.array(c[r][b], float) for c in seeds.values()
-                            if a in c.get(r, {}) and b in c.get(r, {})] for task, seeds in results.items()}  # fmt: skip
-            cells = {task: d for task, d in cells.items() if d}
-            if not cells:
-                continue
-            boot = np.zeros(n_boot)
-            for d in map(np.stack, cells.values()):  # (seeds, episodes) of one task
-                seeds, episodes = rng.integers(len(d), size=(n_boot, len(d), 1)), rng.integers(d.shape[1], size=(n_boot, *d.shape))
-                boot += d[seeds, episodes].mean(-1).sum(-1)
-            boot /= sum(len(d) for d in cells.values())
-            point = float(np.mean([x.mean() for d in cells.values() for x in d]))
-            lo, hi = np.quantile(boot, [0.025, 0.975])
-            out.setdefault(r, {})[f"{a} - {b}"] = {"diff": point, "ci95": [float(lo), float(hi)], "p_diff_gt_0": float((boot > 0).mean()),
-                                                   "cells": sum(len(d) for d in cells.values())}  # fmt: skip
+            if cells := cell_differences(results, (r, a), (r, b)):
+                out.setdefault(r, {})[f"{a} - {b}"] = paired_bootstrap(cells, rng, n_boot)
+    return out
+
+
+def loop_gain(results: dict, arms: list[str], n_boot: int = 10_000, seed: int = 0) -> dict:
+    """Per arm and round r > 1: success(round r) - success(round r-1) over the cells where both
+    rounds of the arm finished, with `paired_bootstrap`'s interval: does one more turn of the loop
+    (its own rollouts merged into the buffer, critic and policy trained again) improve the policy?
+    A cell's rounds are evaluated from the same reset seeds, so its episodes pair across rounds."""
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    rounds = sorted({int(r) for cells in results.values() for c in cells.values() for r in c})
+    for r in rounds[1:]:
+        prev, cur = str(r - 1), str(r)
+        for arm in arms:
+            if cells := cell_differences(results, (cur, arm), (prev, arm)):
+                out.setdefault(f"{r} - {r - 1}", {})[arm] = paired_bootstrap(cells, rng, n_boot)
     return out
 
 
@@ -493,11 +523,20 @@ def markdown(payload: dict, arms: list[str]) -> str:
                 continue
             row = [cell(tasks[t][arm]) if arm in tasks[t] else "" for t in names]
             lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled))} |")
+
+    def diff_row(name: str, d: dict) -> str:
+        return f"| {name} | {d['diff']:+.3f} | [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |"
+
     for r, pairs in ranking(results).items():
         title = f"**The goal's order, round {r}** (success difference over the cells where both arms finished; 95% paired hierarchical bootstrap)"
         lines += [f"\n{title}\n", "| pair | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
         for pair, d in pairs.items():
-            lines.append(f"| {pair} | {d['diff']:+.3f} | [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |")
+            lines.append(diff_row(pair, d))
+    for rounds, gains in loop_gain(results, arms).items():
+        title = f"**The loop's gain, round {rounds}** (each arm's success difference over the cells where both rounds finished; 95% paired hierarchical bootstrap)"
+        lines += [f"\n{title}\n", "| arm | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
+        for arm, d in gains.items():
+            lines.append(diff_row(arm, d))
     return "\n".join(lines)
 
 
@@ -615,7 +654,7 @@ def main() -> None:
         # A selection restored from an earlier --json predates its phases_n10 record: keep that run's.
         phases = (selection or {}).get("phases_n10", previous.get("phases_dev_n10", {}))
         payload = {"settings": settings, "selection": selection, "phases_dev_n10": phases, "table": table,
-                   "ranking": ranking(results), "per_episode": results}  # fmt: skip
+                   "ranking": ranking(results), "loop_gain": loop_gain(results, args.arms), "per_episode": results}  # fmt: skip
         if args.json:
             write_json_atomic(args.json, payload)
         if args.plot and table:

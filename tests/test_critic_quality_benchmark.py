@@ -154,6 +154,25 @@ def test_offpolicy_ranking_pairs_the_arms_episode_by_episode(offpolicy):
     assert d["diff"] == pytest.approx((3 * gain + 0.5) / 4) and d["cells"] == 4  # "u" seed 1 has no round 1
     assert 0 < d["ci95"][0] < d["diff"] < d["ci95"][1] and d["p_diff_gt_0"] == 1
     assert set(out) == {"1"} and "a - missing" not in out["1"]  # round 2 has no pair with both arms
+    # The draws follow sorted tasks and seeds, not the order the cells finished in.
+    shuffled = {t: dict(reversed(better[t].items())) for t in reversed(better)}
+    assert offpolicy.ranking(shuffled, pairs=[("a", "b")], n_boot=2000) == {"1": {"a - b": d}}
+
+
+def test_offpolicy_loop_gain_pairs_each_arms_rounds_episode_by_episode(offpolicy):
+    rng = np.random.default_rng(1)
+    episodes = {s: list(rng.random(50) < 0.5) for s in "01"}
+    # bc is the same in both rounds (paired: exactly 0); awr succeeds in round 2 on every episode it
+    # failed in round 1 (exactly +1 - its round-1 rate); recap has no round 2; seed 2 has no round 2.
+    results = {"t": {s: {"1": {"bc": e, "awr": e, "recap": e}, "2": {"bc": e, "awr": [True] * 50}} for s, e in episodes.items()}}
+    results["t"]["2"] = {"1": {"bc": [False] * 50, "awr": [False] * 50}}
+    out = offpolicy.loop_gain(results, ["bc", "awr", "recap"], n_boot=500)
+    assert set(out) == {"2 - 1"} and set(out["2 - 1"]) == {"bc", "awr"}
+    bc, awr = out["2 - 1"]["bc"], out["2 - 1"]["awr"]
+    assert bc["diff"] == 0 and bc["ci95"] == [0, 0] and bc["cells"] == 2
+    assert awr["diff"] == pytest.approx(1 - np.mean([np.mean(e) for e in episodes.values()])) and awr["p_diff_gt_0"] == 1
+    text = offpolicy.markdown({"per_episode": results, "table": offpolicy.report(results, ["bc", "awr"])}, ["bc", "awr"])
+    assert "**The loop's gain, round 2 - 1**" in text and "| bc | +0.000 | [+0.000, +0.000] | 0.00 | 2 |" in text
 
 
 def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(offpolicy, tmp_path):
