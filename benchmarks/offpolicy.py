@@ -525,7 +525,8 @@ def markdown(payload: dict, arms: list[str]) -> str:
             lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled))} |")
 
     def diff_row(name: str, d: dict) -> str:
-        return f"| {name} | {d['diff']:+.3f} | [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |"
+        signed = [f"{round(x, 9) + 0.0:+.3f}" for x in (d["diff"], *d["ci95"])]  # a float sum's -1e-17 is +0.000
+        return f"| {name} | {signed[0]} | [{signed[1]}, {signed[2]}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |"
 
     for r, pairs in ranking(results).items():
         title = f"**The goal's order, round {r}** (success difference over the cells where both arms finished; 95% paired hierarchical bootstrap)"
