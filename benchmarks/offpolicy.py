@@ -55,9 +55,8 @@ over all evaluation episodes, and for each adjacent pair of the order the issue 
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
 (``ranking``: every arm of a cell is evaluated from the same resets), and for each arm the same
 interval on its round-to-round difference (``loop_gain``: does one more turn of the loop help?).
-``--jobs 2`` runs two cells
-side by side (one per core), ``--arm_jobs 2`` a cell's arms, and ``--cells TASK:SEED ...`` only
-those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
+``--jobs 2`` runs two cells side by side (one per core), ``--arm_jobs 2`` a cell's arms, and
+``--cells TASK:SEED ...`` only those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
 README's tables from a results JSON.
 """
 
