@@ -78,8 +78,11 @@ CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["hist
 CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "--reward_model.n_heads=4",
                 "--reward_model.dim_feedforward=256", "--reward_model.value_hidden_dim=128"]  # fmt: skip
 # The full grid is 8 arms; the issue's budget rule cuts RECAP to WCM and single-frame first.
-ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0", "recap_wcm")
-DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
+# Filtered AWR (AWR's weights on the success episodes only) is not in the default grid: it asks
+# whether a critic adds anything to the success labels, and was first measured on the dev task.
+ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",
+            "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm")  # fmt: skip
+DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0" and not a.startswith("filtered_awr_")]
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
               "gae": ["--gae_lambda=0.95"]}  # fmt: skip
 NORMALIZATIONS = ("per_task", "per_episode")
@@ -102,6 +105,9 @@ SFT_ROLLOUT_SEED, ROUND_ROLLOUT_SEED, EVAL_SEED = 100, 200, 30_000_000
 # The order the issue hopes for, one adjacent pair at a time (better, worse): each is tested on its own.
 GOAL_PAIRS = (("awr_wcm", "awr_lambda0"), ("awr_lambda0", "awr_single_frame"), ("awr_single_frame", "filtered_bc"),
               ("filtered_bc", "bc"), ("recap_wcm", "recap_single_frame"), ("recap_single_frame", "filtered_bc"))  # fmt: skip
+# The same order within the successes: does a critic's weighting beat imitating every success alike?
+FILTERED_AWR_PAIRS = (("filtered_awr_wcm", "filtered_awr_lambda0"), ("filtered_awr_lambda0", "filtered_awr_single_frame"),
+                      ("filtered_awr_single_frame", "filtered_bc"), ("filtered_awr_wcm", "awr_wcm"))  # fmt: skip
 PRESETS = {
     False: {"episodes_per_kind": 10, "demo_noise": [0.5, 1.0, 2.0], "sft_rollouts": 30, "round_rollouts": 30,
             "critic_steps": 500, "policy_steps": 1000, "eval_episodes": 50, "seeds": [0, 1, 2]},
@@ -228,10 +234,13 @@ class Cell:
         if arm == "filtered_bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={successes_flag(returns)}"],
                                      "weighted_act")  # fmt: skip
-        method, critic_name = arm.split("_", 1)
+        method, critic_name = split_arm(arm)
         adv = self.advantages(self.critic(critic_name, returns), returns, choice["estimator"], choice["normalize"])
         if method == "awr":
             return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", awr_flags(choice["beta"]), "weighted_act")
+        if method == "filtered_awr":  # the critic and advantages see every episode; the policy only the successes
+            return self.train_policy(f"{arm}_{tag}", adv, "local/advantages",
+                                     [f"--dataset.episodes={successes_flag(adv)}", *awr_flags(choice["beta"])], "weighted_act")  # fmt: skip
         return self.train_policy(f"{arm}_{tag}", adv, "local/advantages", ["--policy.indicator_dropout=0.3"], "recap_act")
 
 
@@ -247,9 +256,17 @@ def say(text: str) -> None:
         print(text, flush=True)
 
 
+def split_arm(arm: str) -> tuple[str, str | None]:
+    """An arm's method and critic: ``filtered_awr_wcm`` is ("filtered_awr", "wcm"), ``bc`` (None)."""
+    for method in ("filtered_awr", "awr", "recap"):
+        if arm.startswith(f"{method}_"):
+            return method, arm.removeprefix(f"{method}_")
+    return arm, None
+
+
 def critic_names(arms: list[str]) -> list[str]:
-    """The critics the arms use, in order, once each (AWR and RECAP of one critic share it)."""
-    return list(dict.fromkeys(a.split("_", 1)[1] for a in arms if a.startswith(("awr_", "recap_"))))
+    """The critics the arms use, in order, once each (the arms of one critic share it)."""
+    return list(dict.fromkeys(c for c in (split_arm(a)[1] for a in arms) if c is not None))
 
 
 def prepare(cell: Cell, arms: list[str]) -> None:
@@ -469,7 +486,7 @@ def paired_bootstrap(diffs: dict[str, list[np.ndarray]], rng: np.random.Generato
             "p_diff_gt_0": float((boot > 0).mean()), "cells": sum(len(d) for d in diffs.values())}  # fmt: skip
 
 
-def ranking(results: dict, pairs=GOAL_PAIRS, n_boot: int = 10_000, seed: int = 0) -> dict:
+def ranking(results: dict, pairs=GOAL_PAIRS + FILTERED_AWR_PAIRS, n_boot: int = 10_000, seed: int = 0) -> dict:
     """Per round and pair (a, b): success(a) - success(b) over the cells where both finished, with a
     95% paired hierarchical bootstrap interval (`paired_bootstrap`).
 
@@ -619,7 +636,7 @@ def main() -> None:
     if args.markdown:
         print(markdown(json.loads(args.json.read_text()), args.arms))
         return
-    if args.dev_task in args.tasks:
+    if args.dev_task in args.tasks and not args.choice:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
     cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {})}
     unknown = set(args.cells or ()) - {f"{t}:{s}" for s in cfg["seeds"] for t in args.tasks}

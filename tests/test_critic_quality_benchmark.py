@@ -124,7 +124,9 @@ def test_offpolicy_report_pools_the_finished_seeds_per_round_task_and_arm(offpol
     assert set(table) == {"1", "2"} and set(table["1"]) == {"a"}  # task b has no finished cell yet
     assert table["1"]["a"]["bc"]["per_seed"] == {"0": 0.5, "1": 1.0} and table["1"]["a"]["bc"]["episodes"] == 4
     assert table["1"]["a"]["awr_wcm"]["seeds"] == 1 and table["2"]["a"]["bc"]["success_mean"] == 0.0
-    assert offpolicy.DEFAULT_ARMS == [a for a in offpolicy.ALL_ARMS if a != "recap_lambda0"]
+    # The committed run resumes with the default flags: its arms are the default grid's.
+    committed = json.loads((SCRIPT.parent / "results" / "offpolicy.json").read_text())["settings"]["arms"]
+    assert offpolicy.DEFAULT_ARMS == committed and "recap_lambda0" not in committed
     # The README's tables: task a's bc over its 2 seeds, and pooled over every finished cell (here
     # task b's one seed too): mean of the cell rates 0.5, 1.0, 0.0 and Wilson over 3 of 6 episodes.
     results["b"] = {"0": {"1": {"bc": [False, False]}}}
@@ -339,6 +341,40 @@ def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts
     assert labels == [(str(data / f"round1_{arm}_returns"), f"critic_wcm_on_round1_{arm}") for arm in ("awr_wcm", "recap_wcm")]
     policies = {out: Path(root).name for _, root, _, out in steps("lerobot-train") if out.startswith("policy_")}
     assert policies == {f"policy_{arm}_r2": f"adv_critic_wcm_on_round1_{arm}_mc_per_task" for arm in ("awr_wcm", "recap_wcm")}
+
+
+def test_offpolicy_filtered_awr_weights_the_successes_only_with_the_critic_of_every_episode(offpolicy, tmp_path, monkeypatch):
+    """Filtered AWR shares AWR's critic and advantages (trained and labelled on the whole buffer:
+    the value needs the failures) and trains the policy on the success episodes only."""
+    cmds = []
+
+    def fake_run(cmd, log):
+        cmds.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
+        (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
+        (out / "meta").mkdir()
+        (out / "meta" / "info.json").write_text("{}")
+
+    monkeypatch.setattr(offpolicy, "run", fake_run)
+    monkeypatch.setattr(offpolicy, "successes_flag", lambda root: f"[successes of {Path(root).name}]")
+    assert offpolicy.split_arm("filtered_awr_lambda0") == ("filtered_awr", "lambda0")
+    assert offpolicy.split_arm("filtered_bc") == ("filtered_bc", None)
+    assert offpolicy.critic_names(["bc", "filtered_awr_wcm", "awr_wcm", "recap_single_frame"]) == ["wcm", "single_frame"]
+    cell = offpolicy.Cell.under(tmp_path, "t", 0, {"critic_steps": 4, "policy_steps": 4})
+    choice = {"estimator": "mc", "normalize": "per_task", "beta": 0.5}
+    for arm in ("awr_wcm", "filtered_awr_wcm"):
+        cell.arm(arm, cell.root / "data" / "round0", choice, "r1")
+    outs = [(Path(c[0]).name, Path(next(a for a in c if a.startswith("--output_dir="))).name) for c in cmds]
+    assert outs == [("lerobot-wcm", "round0_returns"), ("lerobot-train", "critic_wcm_on_round0"),
+                    ("lerobot-wcm", "adv_critic_wcm_on_round0_mc_per_task"), ("lerobot-train", "policy_awr_wcm_r1"),
+                    ("lerobot-train", "policy_filtered_awr_wcm_r1")]  # one critic and one labelling for both  # fmt: skip
+    policies = {out: c for (_, out), c in zip(outs, cmds, strict=True) if out.startswith("policy_")}
+    flags = {name: [a for a in c if a.startswith(("--dataset.", "--sample_weighting."))] for name, c in policies.items()}
+    adv = "adv_critic_wcm_on_round0_mc_per_task"
+    assert flags["policy_awr_wcm_r1"] == ["--dataset.repo_id=local/advantages", f"--dataset.root={cell.root / adv}",
+                                          *offpolicy.awr_flags(0.5)]  # fmt: skip
+    assert flags["policy_filtered_awr_wcm_r1"] == [*flags["policy_awr_wcm_r1"][:2], f"--dataset.episodes=[successes of {adv}]",
+                                                   *offpolicy.awr_flags(0.5)]  # fmt: skip
 
 
 def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
