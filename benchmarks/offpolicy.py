@@ -18,7 +18,9 @@ For each task and seed (each gets its own buffer, critics and policies; ACT read
    estimator; then one policy per arm (``ARMS``), all ACT of the same size, steps and seed:
    ``bc`` (every episode), ``filtered_bc`` (the success episodes), ``awr_<critic>``
    (``weighted_act``, ``--sample_weighting.type=awr``) and ``recap_<critic>`` (``recap_act``, the
-   advantage indicator, dropout 0.3, conditioned on positive at inference).
+   advantage indicator, dropout 0.3, conditioned on positive at inference), and
+   ``filtered_awr_<critic>``: AWR's critic and advantages, the policy trained on the success
+   episodes only (does a critic add anything to the success labels?).
 3. **Round 2.** Each arm's round-1 policy collects ``--round_rollouts`` episodes, merged into the
    buffer; that arm's critic (if any) is trained again on it, the advantages relabelled and the
    policy trained again (from scratch, same steps).
@@ -57,7 +59,9 @@ over all evaluation episodes, and for each adjacent pair of the order the issue 
 interval on its round-to-round difference (``loop_gain``: does one more turn of the loop help?).
 ``--jobs 2`` runs two cells side by side (one per core), ``--arm_jobs 2`` a cell's arms, and
 ``--cells TASK:SEED ...`` only those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
-README's tables from a results JSON.
+README's tables from a results JSON. With ``--choice`` nothing is chosen, so the development task
+may be a task of the grid: that is how a new arm is first tried there (``--tasks push-v3 --seeds 0
+--choice mc/per_task/1.0 --rounds 1 --arms ...``, in an ``--out_dir`` of its own).
 """
 
 from __future__ import annotations
@@ -78,11 +82,11 @@ CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["hist
 CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "--reward_model.n_heads=4",
                 "--reward_model.dim_feedforward=256", "--reward_model.value_hidden_dim=128"]  # fmt: skip
 # The full grid is 8 arms; the issue's budget rule cuts RECAP to WCM and single-frame first.
-# Filtered AWR (AWR's weights on the success episodes only) is not in the default grid: it asks
-# whether a critic adds anything to the success labels, and was first measured on the dev task.
+# Filtered AWR (AWR's weights on the success episodes only) asks whether a critic adds anything to
+# the success labels; it joined the grid after it beat AWR and matched filtered BC on the dev task.
 ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",
             "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm")  # fmt: skip
-DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0" and not a.startswith("filtered_awr_")]
+DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
               "gae": ["--gae_lambda=0.95"]}  # fmt: skip
 NORMALIZATIONS = ("per_task", "per_episode")
@@ -107,7 +111,8 @@ GOAL_PAIRS = (("awr_wcm", "awr_lambda0"), ("awr_lambda0", "awr_single_frame"), (
               ("filtered_bc", "bc"), ("recap_wcm", "recap_single_frame"), ("recap_single_frame", "filtered_bc"))  # fmt: skip
 # The same order within the successes: does a critic's weighting beat imitating every success alike?
 FILTERED_AWR_PAIRS = (("filtered_awr_wcm", "filtered_awr_lambda0"), ("filtered_awr_lambda0", "filtered_awr_single_frame"),
-                      ("filtered_awr_single_frame", "filtered_bc"), ("filtered_awr_wcm", "awr_wcm"))  # fmt: skip
+                      ("filtered_awr_single_frame", "filtered_bc"), ("filtered_awr_wcm", "filtered_bc"),
+                      ("filtered_awr_wcm", "awr_wcm"))  # fmt: skip
 PRESETS = {
     False: {"episodes_per_kind": 10, "demo_noise": [0.5, 1.0, 2.0], "sft_rollouts": 30, "round_rollouts": 30,
             "critic_steps": 500, "policy_steps": 1000, "eval_episodes": 50, "seeds": [0, 1, 2]},
@@ -313,13 +318,17 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
 
 def restore(previous: dict, settings: dict, out: Path, dev: Cell) -> None:
     """Mark what an earlier session's ``--json`` holds as done (its ``--out_dir`` may be gone): each
-    cell-round's result file and the development run's selection, so that neither runs again."""
+    cell-round's result file and the development run's selection, so that neither runs again. The
+    same settings with more arms resume it too: a cell whose round-0 buffer is on disk adds the new
+    arms on that buffer (paired with the recorded ones); one whose buffer is gone runs again whole."""
     if not previous:
         return
-    if previous["settings"] != settings:
+    old, new = ({k: v for k, v in s.items() if k != "arms"} for s in (previous["settings"], settings))
+    # Arms may be added: the recorded ones are kept and only the new ones run (`run_round`).
+    if old != new or not set(previous["settings"]["arms"]) <= set(settings["arms"]):
         raise SystemExit(
             f"The --json file holds a run with other settings ({previous['settings']}); pass another --json "
-            "to start afresh, or the same flags to resume it."
+            "to start afresh, or the same flags (with more --arms, if you like) to resume it."
         )
     for task, seeds in previous["per_episode"].items():
         for seed, rounds in seeds.items():
@@ -655,7 +664,8 @@ def main() -> None:
             write_json_atomic(args.json, {"rule": "kept while seed 0's SFT success is in [0.1, 0.9]", "tasks": rows})
         return
 
-    settings = {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks, "dev_task": args.dev_task}
+    settings = {**cfg, "arms": args.arms, "rounds": args.rounds, "tasks": args.tasks, "dev_task": args.dev_task,
+                **({"choice": args.choice} if args.choice else {})}  # fmt: skip
     previous = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
     restore(previous, settings, out, dev)
     for task in args.tasks:  # every recorded cell-round is in --json from the first write on

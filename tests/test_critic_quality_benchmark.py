@@ -178,7 +178,7 @@ def test_offpolicy_loop_gain_pairs_each_arms_rounds_episode_by_episode(offpolicy
 
 
 def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(offpolicy, tmp_path):
-    settings = {"seeds": [0, 1], "tasks": ["a"]}
+    settings = {"seeds": [0, 1], "tasks": ["a"], "arms": ["bc"]}
     selection = {"choice": {"estimator": "mc", "normalize": "per_task", "beta": 1.0}}
     previous = {"settings": settings, "selection": selection, "per_episode": {"a": {"1": {"1": {"bc": [True, False]}}}}}
     dev = offpolicy.Cell.under(tmp_path, "dev", 0, {})
@@ -192,6 +192,10 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
     assert offpolicy.run_round(cell, ["bc"], 1, selection["choice"]) == {"bc": [True, False]}
     with pytest.raises(SystemExit, match="other settings"):
         offpolicy.restore(previous, {**settings, "seeds": [0]}, tmp_path, dev)
+    # Arms may be added to a recorded run (only those run), not dropped from it.
+    offpolicy.restore(previous, {**settings, "arms": ["bc", "filtered_awr_wcm"]}, tmp_path, dev)
+    with pytest.raises(SystemExit, match="other settings"):
+        offpolicy.restore(previous, {**settings, "arms": ["awr_wcm"]}, tmp_path, dev)
     # Of 2 rounds only round 1 is recorded, and its policies are gone: the cell must run again whole
     # (retrained round-1 policies are another draw); with them on disk, or all rounds recorded, it stays.
     offpolicy.write_json_atomic(cell.result(1), {"bc": [True, False], "awr_wcm": [False, False]})
