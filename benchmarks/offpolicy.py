@@ -85,8 +85,10 @@ CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "-
 # Filtered AWR (AWR's weights on the success episodes only) asks whether a critic adds anything to
 # the success labels; it joined the grid after it beat AWR and matched filtered BC on the dev task.
 ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",
-            "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm")  # fmt: skip
-DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
+            "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm", "filtered_rwr")  # fmt: skip
+# filtered_rwr (the successes weighted by their return alone, no critic) is the control that says
+# what filtered AWR's critics add; it is not yet in the recorded run, so not yet in the default grid.
+DEFAULT_ARMS = [a for a in ALL_ARMS if a not in ("recap_lambda0", "filtered_rwr")]
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
               "gae": ["--gae_lambda=0.95"]}  # fmt: skip
 NORMALIZATIONS = ("per_task", "per_episode")
@@ -101,8 +103,10 @@ ACT_FLAGS = [
 BETAS = (1.0, 0.3, 0.1)  # AWR's temperature on standardised advantages (w = min(exp(Â/β), 20))
 
 
-def awr_flags(beta: float) -> list[str]:
-    return ["--sample_weighting.type=awr", f"--sample_weighting.extra_params={{beta: {beta}, w_max: 20.0}}"]
+def awr_flags(beta: float, column: str | None = None) -> list[str]:
+    """AWR's lerobot-train flags; `column="return"` weighs by the return alone (RWR: no critic)."""
+    extra = f", column: {column}" if column else ""
+    return ["--sample_weighting.type=awr", f"--sample_weighting.extra_params={{beta: {beta}, w_max: 20.0{extra}}}"]
 
 # collect-rollouts --seed of each rollout set, and lerobot-eval's reset seeds: disjoint streams.
 SFT_ROLLOUT_SEED, ROUND_ROLLOUT_SEED, EVAL_SEED = 100, 200, 30_000_000
@@ -112,7 +116,8 @@ GOAL_PAIRS = (("awr_wcm", "awr_lambda0"), ("awr_lambda0", "awr_single_frame"), (
 # The same order within the successes: does a critic's weighting beat imitating every success alike?
 FILTERED_AWR_PAIRS = (("filtered_awr_wcm", "filtered_awr_lambda0"), ("filtered_awr_lambda0", "filtered_awr_single_frame"),
                       ("filtered_awr_single_frame", "filtered_bc"), ("filtered_awr_wcm", "filtered_bc"),
-                      ("filtered_awr_wcm", "awr_wcm"))  # fmt: skip
+                      ("filtered_awr_wcm", "awr_wcm"), ("filtered_awr_wcm", "filtered_rwr"),
+                      ("filtered_rwr", "filtered_bc"))  # fmt: skip
 PRESETS = {
     False: {"episodes_per_kind": 10, "demo_noise": [0.5, 1.0, 2.0], "sft_rollouts": 30, "round_rollouts": 30,
             "critic_steps": 500, "policy_steps": 1000, "eval_episodes": 50, "seeds": [0, 1, 2]},
@@ -236,9 +241,10 @@ class Cell:
         returns = self.returns(buffer)
         if arm == "bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
-        if arm == "filtered_bc":
-            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={successes_flag(returns)}"],
-                                     "weighted_act")  # fmt: skip
+        if arm in ("filtered_bc", "filtered_rwr"):
+            weights = awr_flags(choice["beta"], column="return") if arm == "filtered_rwr" else []
+            return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [f"--dataset.episodes={successes_flag(returns)}",
+                                     *weights], "weighted_act")  # fmt: skip
         method, critic_name = split_arm(arm)
         adv = self.advantages(self.critic(critic_name, returns), returns, choice["estimator"], choice["normalize"])
         if method == "awr":

@@ -136,3 +136,23 @@ def test_awr_errors_name_the_fix(advantages, labelled_dataset, tmp_path):
         make_sample_weighter(SampleWeightingConfig(type="awr"), _act("act"), "cpu", str(advantages), "x")
     weighter = make_sample_weighter(SampleWeightingConfig(type="awr"), policy, "cpu", str(advantages), "local/toy_returns_advantages")
     assert isinstance(weighter, AWRWeighter) and weighter.std > 0
+
+
+def test_rwr_weighs_by_the_return_column_with_its_own_statistics(labelled_dataset):
+    """`column: return` is reward-weighted regression: no critic, the return's stats, the return's column."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.utils.sample_weighting import SampleWeightingConfig, make_sample_weighter
+
+    cfg = SampleWeightingConfig(type="awr", extra_params={"column": "return", "beta": 2.0})
+    weighter = make_sample_weighter(cfg, _act("weighted_act"), "cpu", str(labelled_dataset), "local/toy_returns")
+    stats = LeRobotDatasetMetadata("local/toy_returns", root=labelled_dataset).stats["return"]
+    mean, std = float(stats["mean"][0]), float(stats["std"][0])
+    assert weighter.column == "return" and weighter.mean == pytest.approx(mean) and weighter.std == pytest.approx(std)
+    # The advantage column, present or not, is ignored: one return at the mean, one a std above it.
+    w, _ = weighter.compute_batch_weights({"return": torch.tensor([[mean], [mean + std]]), "advantage": torch.full((2, 1), 1e3)})
+    assert torch.allclose(w, torch.tensor([1.0, math.exp(0.5)]), atol=1e-5)
+    with pytest.raises(KeyError, match="'return' column.*label-returns"):
+        weighter.compute_batch_weights({"advantage": torch.zeros(2, 1)})
+    with pytest.raises(ValueError, match="one of \\['advantage', 'return'\\], not 'value'"):
+        make_sample_weighter(SampleWeightingConfig(type="awr", extra_params={"column": "value"}), _act("weighted_act"), "cpu",
+                             str(labelled_dataset), "local/toy_returns")  # fmt: skip

@@ -379,6 +379,14 @@ def test_offpolicy_filtered_awr_weights_the_successes_only_with_the_critic_of_ev
                                           *offpolicy.awr_flags(0.5)]  # fmt: skip
     assert flags["policy_filtered_awr_wcm_r1"] == [*flags["policy_awr_wcm_r1"][:2], f"--dataset.episodes=[successes of {adv}]",
                                                    *offpolicy.awr_flags(0.5)]  # fmt: skip
+    # The control: the successes weighted by their return, with no critic trained or read.
+    cmds.clear()
+    cell.arm("filtered_rwr", cell.root / "data" / "round0", choice, "r1")
+    assert [Path(next(a for a in c if a.startswith("--output_dir="))).name for c in cmds] == ["policy_filtered_rwr_r1"]
+    assert [a for a in cmds[0] if a.startswith(("--dataset.", "--sample_weighting."))] == [
+        "--dataset.repo_id=local/returns", f"--dataset.root={cell.root / 'data' / 'round0_returns'}",
+        "--dataset.episodes=[successes of round0_returns]", "--sample_weighting.type=awr",
+        "--sample_weighting.extra_params={beta: 0.5, w_max: 20.0, column: return}"]  # fmt: skip
 
 
 def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):

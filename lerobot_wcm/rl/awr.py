@@ -4,7 +4,9 @@
         --sample_weighting.type=awr [--sample_weighting.extra_params='{beta: 1.0, w_max: 20.0}']
 
 Each sample's loss is weighted by w = min(exp(Â/β), w_max), with Â the `advantage` column (written
-by `lerobot-wcm label-advantages`) standardised by the dataset's own mean and std.
+by `lerobot-wcm label-advantages`) standardised by the dataset's own mean and std. With
+`extra_params='{column: return}'` it weights by the `return` column of `label-returns` instead:
+reward-weighted regression, no critic at all, which is the control that says what a critic adds.
 
 Why a sample-weighting type and not policy subclasses: lerobot-train already multiplies
 `policy.forward(batch, reduction="none")` by the weights of a `SampleWeighter` and normalises by
@@ -24,9 +26,11 @@ from pathlib import Path
 import torch
 from lerobot.utils.sample_weighting import SampleWeighter, SampleWeightingConfig
 
-from lerobot_wcm.constants import ADVANTAGE_KEY
+from lerobot_wcm.constants import ADVANTAGE_KEY, RETURN_KEY
 
 AWR_DEFAULTS = {"beta": 1.0, "w_max": 20.0}
+# The columns a weight may be computed from: the critic's advantage, or the return alone (RWR).
+WEIGHT_COLUMNS = (ADVANTAGE_KEY, RETURN_KEY)
 
 
 def awr_weights(advantage: torch.Tensor, beta: float, w_max: float) -> torch.Tensor:
@@ -35,23 +39,26 @@ def awr_weights(advantage: torch.Tensor, beta: float, w_max: float) -> torch.Ten
 
 
 class AWRWeighter(SampleWeighter):
-    """Per-sample AWR weights from the batch's `advantage` column."""
+    """Per-sample AWR weights from the batch's `advantage` column (or `return`: RWR)."""
 
-    def __init__(self, mean: float, std: float, beta: float, w_max: float, device: torch.device | str = "cpu"):
+    def __init__(self, mean: float, std: float, beta: float, w_max: float, device: torch.device | str = "cpu",
+                 column: str = ADVANTAGE_KEY):  # fmt: skip
         if beta <= 0 or w_max < 1:
             raise ValueError(f"AWR needs beta > 0 and w_max >= 1, got beta={beta}, w_max={w_max}.")
         if not std > 0:
-            raise ValueError(f"The advantage column has std {std}: every advantage is the same, so AWR cannot weight.")
+            raise ValueError(f"The {column} column has std {std}: every value is the same, so AWR cannot weight.")
         self.mean, self.std, self.beta, self.w_max, self.device = mean, std, beta, w_max, torch.device(device)
+        self.column = column
         self._n, self._sum, self._clipped = 0, 0.0, 0
 
     def compute_batch_weights(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        if ADVANTAGE_KEY not in batch:
+        if self.column not in batch:
+            tool = "label-advantages" if self.column == ADVANTAGE_KEY else "label-returns"
             raise KeyError(
-                f"AWR needs the {ADVANTAGE_KEY!r} column in the training batch; train on a dataset written by "
-                "`lerobot-wcm label-advantages`."
+                f"AWR needs the {self.column!r} column in the training batch; train on a dataset written by "
+                f"`lerobot-wcm {tool}`."
             )
-        adv = torch.as_tensor(batch[ADVANTAGE_KEY], dtype=torch.float32, device=self.device).reshape(-1)
+        adv = torch.as_tensor(batch[self.column], dtype=torch.float32, device=self.device).reshape(-1)
         w = awr_weights((adv - self.mean) / self.std, self.beta, self.w_max)
         clipped = int((w >= self.w_max * (1 - 1e-6)).sum())
         self._n, self._sum, self._clipped = self._n + len(w), self._sum + float(w.sum()), self._clipped + clipped
@@ -77,20 +84,25 @@ def make_awr_weighter(
     config: SampleWeightingConfig, policy: torch.nn.Module, device: torch.device, dataset_root: str | None,
     dataset_repo_id: str | None,
 ) -> AWRWeighter:
-    """The `awr` sample weighter: Â standardised by the training dataset's `advantage` statistics."""
+    """The `awr` sample weighter: Â standardised by the training dataset's statistics of its column."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     check_per_sample_loss(policy)
-    unknown = set(config.extra_params) - set(AWR_DEFAULTS)
+    known = [*AWR_DEFAULTS, "column"]
+    unknown = set(config.extra_params) - set(known)
     if unknown:
-        raise ValueError(f"Unknown AWR parameters {sorted(unknown)} in --sample_weighting.extra_params; known: {list(AWR_DEFAULTS)}.")
-    params = {**AWR_DEFAULTS, **config.extra_params}
+        raise ValueError(f"Unknown AWR parameters {sorted(unknown)} in --sample_weighting.extra_params; known: {known}.")
+    params = {**AWR_DEFAULTS, "column": ADVANTAGE_KEY, **config.extra_params}
+    column = params["column"]
+    if column not in WEIGHT_COLUMNS:
+        raise ValueError(f"AWR weighs by one of {list(WEIGHT_COLUMNS)}, not {column!r} (--sample_weighting.extra_params).")
     meta = LeRobotDatasetMetadata(dataset_repo_id, root=Path(dataset_root) if dataset_root else None)
-    if ADVANTAGE_KEY not in meta.features:
+    if column not in meta.features:
+        tool = "label-advantages --critic=..." if column == ADVANTAGE_KEY else "label-returns"
         raise ValueError(
-            f"Dataset {dataset_repo_id} has no {ADVANTAGE_KEY!r} column: label it first with "
-            "`lerobot-wcm label-advantages --critic=... --dataset.repo_id=...`."
+            f"Dataset {dataset_repo_id} has no {column!r} column: label it first with "
+            f"`lerobot-wcm {tool} --dataset.repo_id=...`."
         )
-    stats = meta.stats[ADVANTAGE_KEY]
+    stats = meta.stats[column]
     mean, std = (float(torch.as_tensor(stats[k]).reshape(-1)[0]) for k in ("mean", "std"))
-    return AWRWeighter(mean, std, float(params["beta"]), float(params["w_max"]), device)
+    return AWRWeighter(mean, std, float(params["beta"]), float(params["w_max"]), device, column)
