@@ -81,7 +81,7 @@ from lerobot_wcm.experiment import ABLATIONS, bin_path, episodes_flag, run, succ
 CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["history_lambda0"], "wcm": ABLATIONS["wcm"]}
 CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "--reward_model.n_heads=4",
                 "--reward_model.dim_feedforward=256", "--reward_model.value_hidden_dim=128"]  # fmt: skip
-# The full grid is 8 arms; the budget rule cuts RECAP to WCM and single-frame first.
+# The budget rule cuts RECAP to WCM and single-frame first (recap_lambda0 is not run).
 # Filtered AWR (AWR's weights on the success episodes only) asks whether a critic adds anything to
 # the success labels; it joined the grid after it beat AWR and matched filtered BC on the dev task.
 ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",

@@ -29,8 +29,9 @@ from lerobot.utils.sample_weighting import SampleWeighter, SampleWeightingConfig
 from lerobot_wcm.constants import ADVANTAGE_KEY, RETURN_KEY
 
 AWR_DEFAULTS = {"beta": 1.0, "w_max": 20.0}
-# The columns a weight may be computed from: the critic's advantage, or the return alone (RWR).
-WEIGHT_COLUMNS = (ADVANTAGE_KEY, RETURN_KEY)
+# The columns a weight may be computed from (the critic's advantage, or the return alone: RWR), and
+# the command that writes each.
+WEIGHT_COLUMNS = {ADVANTAGE_KEY: "label-advantages --critic=...", RETURN_KEY: "label-returns"}
 
 
 def awr_weights(advantage: torch.Tensor, beta: float, w_max: float) -> torch.Tensor:
@@ -53,10 +54,9 @@ class AWRWeighter(SampleWeighter):
 
     def compute_batch_weights(self, batch: dict) -> tuple[torch.Tensor, dict]:
         if self.column not in batch:
-            tool = "label-advantages" if self.column == ADVANTAGE_KEY else "label-returns"
             raise KeyError(
                 f"AWR needs the {self.column!r} column in the training batch; train on a dataset written by "
-                f"`lerobot-wcm {tool}`."
+                f"`lerobot-wcm {WEIGHT_COLUMNS[self.column]}`."
             )
         adv = torch.as_tensor(batch[self.column], dtype=torch.float32, device=self.device).reshape(-1)
         w = awr_weights((adv - self.mean) / self.std, self.beta, self.w_max)
@@ -98,10 +98,9 @@ def make_awr_weighter(
         raise ValueError(f"AWR weighs by one of {list(WEIGHT_COLUMNS)}, not {column!r} (--sample_weighting.extra_params).")
     meta = LeRobotDatasetMetadata(dataset_repo_id, root=Path(dataset_root) if dataset_root else None)
     if column not in meta.features:
-        tool = "label-advantages --critic=..." if column == ADVANTAGE_KEY else "label-returns"
         raise ValueError(
             f"Dataset {dataset_repo_id} has no {column!r} column: label it first with "
-            f"`lerobot-wcm {tool} --dataset.repo_id=...`."
+            f"`lerobot-wcm {WEIGHT_COLUMNS[column]} --dataset.repo_id=...`."
         )
     stats = meta.stats[column]
     mean, std = (float(torch.as_tensor(stats[k]).reshape(-1)[0]) for k in ("mean", "std"))
