@@ -310,28 +310,39 @@ def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy,
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and not cell.result(1).exists()
 
 
-def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts(offpolicy, tmp_path, monkeypatch):
-    """Round 2's AWR and RECAP arms of one critic have different buffers (each holds its own round-1
-    policy's rollouts): each must get a critic trained on its buffer and advantages labelled on it.
-    In round 1 they share the buffer, so they share one critic and one labelling."""
-    ran = []
+@pytest.fixture
+def tool_calls(offpolicy, monkeypatch) -> list[list[str]]:
+    """The benchmark's tool commands, recorded instead of run; each leaves behind what the tool would
+    (a checkpoint and a dataset's info.json in its --output_dir), so that the next step finds it."""
+    cmds: list[list[str]] = []
 
-    def fake_run(cmd, log):  # what each tool would leave behind, so that the next step finds it
-        flags = dict(a.removeprefix("--").split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
-        tool = Path(cmd[0]).name + (f" {cmd[1]}" if Path(cmd[0]).name == "lerobot-wcm" else "")
-        ran.append((tool, flags.get("dataset.root"), flags.get("critic"), Path(flags["output_dir"]).name))
-        out = Path(flags["output_dir"])
+    def fake_run(cmd, log):
+        cmds.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
         (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
         (out / "meta").mkdir()
         (out / "meta" / "info.json").write_text("{}")
 
     monkeypatch.setattr(offpolicy, "run", fake_run)
+    return cmds
+
+
+def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts(offpolicy, tmp_path, tool_calls):
+    """Round 2's AWR and RECAP arms of one critic have different buffers (each holds its own round-1
+    policy's rollouts): each must get a critic trained on its buffer and advantages labelled on it.
+    In round 1 they share the buffer, so they share one critic and one labelling."""
+    ran = tool_calls
     cell = offpolicy.Cell.under(tmp_path, "t", 0, {"critic_steps": 4, "policy_steps": 4})
     choice = {"estimator": "mc", "normalize": "per_task", "beta": 1.0}
     data = cell.root / "data"
 
     def steps(tool):
-        return [r for r in ran if r[0] == tool]
+        rows = []
+        for cmd in ran:
+            flags = dict(a.removeprefix("--").split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
+            name = Path(cmd[0]).name + (f" {cmd[1]}" if Path(cmd[0]).name == "lerobot-wcm" else "")
+            rows.append((name, flags.get("dataset.root"), flags.get("critic"), Path(flags["output_dir"]).name))
+        return [r for r in rows if r[0] == tool]
 
     for arm in ("awr_wcm", "recap_wcm"):
         cell.arm(arm, data / "round0", choice, "r1")
@@ -347,19 +358,11 @@ def test_offpolicy_round2_arms_of_one_critic_each_train_it_on_their_own_rollouts
     assert policies == {f"policy_{arm}_r2": f"adv_critic_wcm_on_round1_{arm}_mc_per_task" for arm in ("awr_wcm", "recap_wcm")}
 
 
-def test_offpolicy_filtered_awr_weights_the_successes_only_with_the_critic_of_every_episode(offpolicy, tmp_path, monkeypatch):
+def test_offpolicy_filtered_awr_weights_the_successes_only_with_the_critic_of_every_episode(offpolicy, tmp_path, monkeypatch,
+                                                                                             tool_calls):
     """Filtered AWR shares AWR's critic and advantages (trained and labelled on the whole buffer:
     the value needs the failures) and trains the policy on the success episodes only."""
-    cmds = []
-
-    def fake_run(cmd, log):
-        cmds.append(cmd)
-        out = Path(next(a for a in cmd if a.startswith("--output_dir=")).split("=", 1)[1])
-        (out / "checkpoints" / "last" / "pretrained_model").mkdir(parents=True)
-        (out / "meta").mkdir()
-        (out / "meta" / "info.json").write_text("{}")
-
-    monkeypatch.setattr(offpolicy, "run", fake_run)
+    cmds = tool_calls
     monkeypatch.setattr(offpolicy, "successes_flag", lambda root: f"[successes of {Path(root).name}]")
     assert offpolicy.split_arm("filtered_awr_lambda0") == ("filtered_awr", "lambda0")
     assert offpolicy.split_arm("filtered_bc") == ("filtered_bc", None)
