@@ -87,8 +87,8 @@ CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "-
 ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",
             "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm", "filtered_rwr")  # fmt: skip
 # filtered_rwr (the successes weighted by their return alone, no critic) is the control that says
-# what filtered AWR's critics add; it is not yet in the recorded run, so not yet in the default grid.
-DEFAULT_ARMS = [a for a in ALL_ARMS if a not in ("recap_lambda0", "filtered_rwr")]
+# what filtered AWR's critics add: on the dev task it fell below filtered BC, so it is in the grid.
+DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
               "gae": ["--gae_lambda=0.95"]}  # fmt: skip
 NORMALIZATIONS = ("per_task", "per_episode")
@@ -397,20 +397,22 @@ def select_estimator(cell: Cell) -> dict:
     return record
 
 
-def phase_weights(adv_root: Path, bins: int = 4) -> dict:
+def phase_weights(adv_root: Path, bins: int = 4, column: str = "advantage") -> dict:
     """Mean advantage and AWR weight by phase (quarters of each success episode's length), as
     lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats), the
     successes' shares of frames and of weight, the effective share of frames the weights leave, and
-    each episode kind and outcome's shares of frames and weight and mean standardised advantage."""
+    each episode kind and outcome's shares of frames and weight and mean standardised advantage.
+    `column="return"` (on a label-returns folder) does the same for RWR's weights (AWR's
+    `column: return`); the keys then name the return instead of the advantage."""
     import torch
 
-    from lerobot_wcm.constants import ADVANTAGE_KEY, EPISODE_KIND_KEY, SUCCESS_KEY
+    from lerobot_wcm.constants import EPISODE_KIND_KEY, SUCCESS_KEY
     from lerobot_wcm.evaluation.values import episode_kind_name
     from lerobot_wcm.rl.awr import AWR_DEFAULTS, awr_weights
 
     frames = advantage_frames(adv_root)
-    stats = json.loads((adv_root / "meta" / "stats.json").read_text())[ADVANTAGE_KEY]
-    adv = np.stack(frames[ADVANTAGE_KEY].to_numpy()).reshape(-1)
+    stats = json.loads((adv_root / "meta" / "stats.json").read_text())[column]
+    adv = np.stack(frames[column].to_numpy()).reshape(-1)
     std_adv = (adv - stats["mean"][0]) / stats["std"][0]
     frames = frames.assign(adv=adv, std_adv=std_adv, weight=awr_weights(torch.as_tensor(std_adv), **AWR_DEFAULTS).numpy(),
                            success=np.stack(frames[SUCCESS_KEY].to_numpy()).reshape(-1),
@@ -425,13 +427,13 @@ def phase_weights(adv_root: Path, bins: int = 4) -> dict:
              for k, e, w in zip(frames["kind"], frames["episode_index"], won, strict=True)]  # fmt: skip
     shares = frames.groupby(group).agg(n=("weight", "size"), w=("weight", "sum"), a=("std_adv", "mean"))
     total = frames["weight"].sum()
-    return {"advantage": by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
+    return {column: by_phase["adv"].tolist(), "weight": by_phase["weight"].tolist(),
             "success_weight_share": float(wins["weight"].sum() / total),
             "success_frame_share": len(wins) / len(frames),
             # Kish's effective sample size over the frames: the share of the buffer AWR in effect trains on.
             "effective_frame_share": float(total**2 / (frames["weight"] ** 2).sum() / len(frames)),
             "by_kind": {g: {"frame_share": int(n) / len(frames), "weight_share": float(w / total),
-                            "standardised_advantage": float(a)} for g, (n, w, a) in shares.iterrows()}}  # fmt: skip
+                            f"standardised_{column}": float(a)} for g, (n, w, a) in shares.iterrows()}}  # fmt: skip
 
 
 def advantage_frames(adv_root: Path):
@@ -441,16 +443,14 @@ def advantage_frames(adv_root: Path):
     return pd.concat(pd.read_parquet(p) for p in sorted((adv_root / "data").glob("*/*.parquet")))
 
 
-def advantage_correlations(adv_roots: list[Path]) -> dict[str, float]:
-    """Pearson correlation of the advantages of every pair of folders labelled on one buffer."""
-    from lerobot_wcm.constants import ADVANTAGE_KEY
-
+def advantage_correlations(adv_roots: list[Path], column: str = "advantage") -> dict[str, float]:
+    """Pearson correlation of the advantages (or `column`) of every pair of folders labelled on one buffer."""
     frames = {root: advantage_frames(root) for root in adv_roots}
     first = frames[adv_roots[0]][["episode_index", "frame_index"]].to_numpy()
     for root, f in frames.items():
         if not np.array_equal(f[["episode_index", "frame_index"]].to_numpy(), first):
             raise ValueError(f"{root} labels other frames than {adv_roots[0]}: compare folders of one buffer")
-    adv = {root: np.stack(f[ADVANTAGE_KEY].to_numpy()).reshape(-1) for root, f in frames.items()}
+    adv = {root: np.stack(f[column].to_numpy()).reshape(-1) for root, f in frames.items()}
     return {f"{a.name} ~ {b.name}": float(np.corrcoef(adv[a], adv[b])[0, 1])
             for i, a in enumerate(adv_roots) for b in adv_roots[i + 1:]}  # fmt: skip
 
@@ -643,10 +643,13 @@ def main() -> None:
     parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
     parser.add_argument("--phases", nargs="+", type=Path, metavar="ADV_DIR",
                         help="print the phase analysis of these advantage folders (one buffer: AWR weight by phase of the successes, by episode kind, effective share of frames) and the correlations of their advantages, and exit")  # fmt: skip
+    parser.add_argument("--phases_column", default="advantage", choices=["advantage", "return"],
+                        help="--phases of label-returns folders: RWR's weights (the return column)")
     args = parser.parse_args()
     if args.phases:
-        print(json.dumps({"phases": {str(d): phase_weights(d) for d in args.phases},
-                          "correlations": advantage_correlations(args.phases)}, indent=1))  # fmt: skip
+        col = args.phases_column
+        print(json.dumps({"phases": {str(d): phase_weights(d, column=col) for d in args.phases},
+                          "correlations": advantage_correlations(args.phases, col)}, indent=1))  # fmt: skip
         return
     if args.markdown:
         print(markdown(json.loads(args.json.read_text()), args.arms))

@@ -414,18 +414,19 @@ def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_
     pyplot().close(fig)
 
 
-def write_advantages(root, adv, frame_index=None):
-    """A two-episode advantage dataset as label-advantages writes it: a success of 8 frames, then a failure of 4."""
+def write_advantages(root, adv, frame_index=None, column="advantage"):
+    """A two-episode advantage dataset as label-advantages writes it (label-returns' with `column="return"`):
+    a success of 8 frames, then a failure of 4."""
     import pandas as pd
 
-    frames = pd.DataFrame({"advantage": [np.array([a], np.float32) for a in adv],
+    frames = pd.DataFrame({column: [np.array([a], np.float32) for a in adv],
                            "next.success": [np.array([i == 7]) for i in range(12)],
                            "episode_kind": [np.array([0])] * 8 + [np.array([1])] * 4, "episode_index": [0] * 8 + [1] * 4,
                            "frame_index": frame_index or [*range(8), *range(4)]})  # fmt: skip
     (root / "data" / "chunk-000").mkdir(parents=True)
     frames.to_parquet(root / "data" / "chunk-000" / "file-000.parquet")
     (root / "meta").mkdir()
-    (root / "meta" / "stats.json").write_text(json.dumps({"advantage": {"mean": [1.0], "std": [0.5]}}))
+    (root / "meta" / "stats.json").write_text(json.dumps({column: {"mean": [1.0], "std": [0.5]}}))
     return root
 
 
@@ -444,6 +445,18 @@ def test_offpolicy_phase_weights_bin_each_success_by_quarter_as_awr_weighs_it(of
                                                   "standardised_advantage": pytest.approx(std.mean())},
                               "near_success/failure": {"frame_share": pytest.approx(4 / 12), "weight_share": pytest.approx(w[8:].sum() / w.sum(), rel=1e-5),
                                                        "standardised_advantage": pytest.approx(-4.0)}}  # fmt: skip
+
+
+def test_offpolicy_phase_weights_of_the_return_column_are_rwrs(offpolicy, tmp_path):
+    ret = [0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95, 1.0] + [0.0] * 4
+    out = offpolicy.phase_weights(write_advantages(tmp_path, ret, column="return"), column="return")
+    assert out["return"] == pytest.approx([0.55, 0.75, 0.875, 0.975]) and "advantage" not in out
+    std = (np.array(ret[:8]) - 1.0) / 0.5  # standardised by the return's own stats, as RWR weighs it
+    assert out["weight"] == pytest.approx(np.exp(std).reshape(4, 2).mean(1), rel=1e-5)
+    assert np.all(np.diff(out["weight"]) > 0)  # rising along the success
+    assert out["by_kind"]["near_success/failure"]["standardised_return"] == pytest.approx(-2.0)
+    with pytest.raises(KeyError):  # an advantage folder has no return column to weigh by
+        offpolicy.phase_weights(write_advantages(tmp_path / "adv", ret), column="return")
 
 
 def test_offpolicy_advantage_correlations_pair_folders_of_one_buffer_only(offpolicy, tmp_path):
