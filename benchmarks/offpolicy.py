@@ -367,6 +367,14 @@ def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
     return True
 
 
+def cell_order(recorded: dict, arms: list[str], rounds: int) -> int:
+    """A cell's place in the queue from its recorded {round: {arm: successes}}: 0 when every arm of
+    every round is recorded (it costs nothing), 1 when nothing is (fresh), 2 when only part is."""
+    if all(set(arms) <= set(recorded.get(str(r), {})) for r in range(1, rounds + 1)):
+        return 0
+    return 1 if not recorded else 2
+
+
 def select_estimator(cell: Cell) -> dict:
     """The development run (module docstring); returns its record, with the frozen `choice`."""
     record_file = cell.root / "selection.json"
@@ -719,12 +727,11 @@ def main() -> None:
         # Cell by cell, all rounds of a cell in one job: a session that ends loses only its
         # unfinished cells, and a cell's round r + 1 finds round r's policies still on disk. Cells
         # whose rounds are all in --json come first (they cost nothing), then the fresh ones, then
-        # those with only some rounds recorded (run again whole where their policies are gone).
+        # those with only some rounds or arms recorded (run again whole where their policies are gone).
         recorded = previous.get("per_episode", {})
 
         def order(cell: tuple[int, str]) -> int:
-            n = len(recorded.get(cell[1], {}).get(str(cell[0]), {}))
-            return 0 if n == args.rounds else 1 if n == 0 else 2
+            return cell_order(recorded.get(cell[1], {}).get(str(cell[0]), {}), args.arms, args.rounds)
 
         cells = sorted(((s, t) for s in cfg["seeds"] for t in args.tasks), key=order)
         if args.cells:  # the others keep what is recorded, and nothing of theirs runs

@@ -210,6 +210,14 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
     assert not offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)  # nothing recorded: a fresh cell
 
 
+def test_offpolicy_cells_lacking_an_added_arm_are_not_queued_as_recorded(offpolicy):
+    whole = {"1": {"bc": [True]}, "2": {"bc": [False]}}
+    assert offpolicy.cell_order(whole, ["bc"], rounds=2) == 0
+    assert offpolicy.cell_order(whole, ["bc", "filtered_rwr"], rounds=2) == 2  # both rounds, not every arm
+    assert offpolicy.cell_order({"1": {"bc": [True]}}, ["bc"], rounds=2) == 2
+    assert offpolicy.cell_order({}, ["bc"], rounds=2) == 1
+
+
 def test_write_json_atomic_replaces_whole_files_only(tmp_path):
     from lerobot_wcm.experiment import write_json_atomic
 
