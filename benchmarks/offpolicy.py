@@ -419,6 +419,9 @@ def phase_weights(adv_root: Path, bins: int = 4, column: str = "advantage") -> d
     from lerobot_wcm.rl.awr import AWR_DEFAULTS, awr_weights
 
     frames = advantage_frames(adv_root)
+    if column not in frames:
+        raise ValueError(f"{adv_root} has no {column!r} column: --phases_column return reads label-returns "
+                         "folders, advantage reads label-advantages ones")  # fmt: skip
     stats = json.loads((adv_root / "meta" / "stats.json").read_text())[column]
     adv = np.stack(frames[column].to_numpy()).reshape(-1)
     std_adv = (adv - stats["mean"][0]) / stats["std"][0]
@@ -726,7 +729,7 @@ def main() -> None:
 
         # Cell by cell, all rounds of a cell in one job: a session that ends loses only its
         # unfinished cells, and a cell's round r + 1 finds round r's policies still on disk. Cells
-        # whose rounds are all in --json come first (they cost nothing), then the fresh ones, then
+        # recorded whole in --json come first (they cost nothing), then the fresh ones, then
         # those with only some rounds or arms recorded (run again whole where their policies are gone).
         recorded = previous.get("per_episode", {})
 

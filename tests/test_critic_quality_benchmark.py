@@ -463,7 +463,7 @@ def test_offpolicy_phase_weights_of_the_return_column_are_rwrs(offpolicy, tmp_pa
     assert out["weight"] == pytest.approx(np.exp(std).reshape(4, 2).mean(1), rel=1e-5)
     assert np.all(np.diff(out["weight"]) > 0)  # rising along the success
     assert out["by_kind"]["near_success/failure"]["standardised_return"] == pytest.approx(-2.0)
-    with pytest.raises(KeyError):  # an advantage folder has no return column to weigh by
+    with pytest.raises(ValueError, match="no 'return' column: --phases_column return reads label-returns"):
         offpolicy.phase_weights(write_advantages(tmp_path / "adv", ret), column="return")
 
 
