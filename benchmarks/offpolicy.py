@@ -76,6 +76,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_wcm.constants import ADVANTAGE_KEY, RETURN_KEY
 from lerobot_wcm.experiment import ABLATIONS, bin_path, episodes_flag, run, success_summary, write_json_atomic
 
 CRITICS = {"single_frame": ABLATIONS["single_frame"], "lambda0": ABLATIONS["history_lambda0"], "wcm": ABLATIONS["wcm"]}
@@ -405,7 +406,7 @@ def select_estimator(cell: Cell) -> dict:
     return record
 
 
-def phase_weights(adv_root: Path, bins: int = 4, column: str = "advantage") -> dict:
+def phase_weights(adv_root: Path, bins: int = 4, column: str = ADVANTAGE_KEY) -> dict:
     """Mean advantage and AWR weight by phase (quarters of each success episode's length), as
     lerobot-train's AWR weighter gives them (standardised by the dataset's advantage stats), the
     successes' shares of frames and of weight, the effective share of frames the weights leave, and
@@ -454,7 +455,7 @@ def advantage_frames(adv_root: Path):
     return pd.concat(pd.read_parquet(p) for p in sorted((adv_root / "data").glob("*/*.parquet")))
 
 
-def advantage_correlations(adv_roots: list[Path], column: str = "advantage") -> dict[str, float]:
+def advantage_correlations(adv_roots: list[Path], column: str = ADVANTAGE_KEY) -> dict[str, float]:
     """Pearson correlation of the advantages (or `column`) of every pair of folders labelled on one buffer."""
     frames = {root: advantage_frames(root) for root in adv_roots}
     first = frames[adv_roots[0]][["episode_index", "frame_index"]].to_numpy()
@@ -654,7 +655,7 @@ def main() -> None:
     parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
     parser.add_argument("--phases", nargs="+", type=Path, metavar="ADV_DIR",
                         help="print the phase analysis of these advantage folders (one buffer: AWR weight by phase of the successes, by episode kind, effective share of frames) and the correlations of their advantages, and exit")  # fmt: skip
-    parser.add_argument("--phases_column", default="advantage", choices=["advantage", "return"],
+    parser.add_argument("--phases_column", default=ADVANTAGE_KEY, choices=[ADVANTAGE_KEY, RETURN_KEY],
                         help="--phases of label-returns folders: RWR's weights (the return column)")
     args = parser.parse_args()
     if args.phases:
