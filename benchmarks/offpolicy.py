@@ -48,7 +48,9 @@ The ``--json`` of an earlier run with the same settings is also a resume point w
 is gone (another machine, a fresh checkout): its recorded cells and development selection are not
 run again. A cell with only some rounds (or some arms of a round) recorded, and the policies those
 build on gone, runs again whole, and its new
-results replace the recorded ones: training is bit-reproducible on one machine but not across
+results replace the recorded ones, unless only the round-0 buffer is gone: it is rebuilt, and when a
+recorded critic-free arm retrained on it repeats its evaluation episode for episode, the recorded
+results stay and only the added arms run (``buffer_reproduces``). Training is bit-reproducible on one machine but not across
 machines (measured: the same commands gave other policies in another session), so a round 2 built on
 retrained round-1 policies would not follow from the recorded round 1. Cells run whole, all rounds in
 one job, so a stopped run loses only its unfinished cell-rounds. The
@@ -127,6 +129,9 @@ PRESETS = {
 }  # fmt: skip
 EPISODE_LENGTH = 60
 _print_lock = threading.Lock()
+# The arms that check a rebuilt buffer (`buffer_reproduces`): no critic, so one policy's cost; bc
+# first, as it trains on every episode of the buffer.
+WITNESS_ARMS = ("bc", "filtered_bc")
 
 
 def done(path: Path) -> bool:
@@ -353,19 +358,35 @@ def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
 
     A cell is partly recorded when some of its rounds, or some arms of a round, are not in its result
     files. The first such round r needs, for each arm it lacks, that arm's round r - 1 policy (the
-    round-0 buffer when r = 1)."""
+    round-0 buffer when r = 1: on disk, or rebuilt and found to reproduce by `buffer_reproduces`)."""
     recorded = {r: json.loads(cell.result(r).read_text()) for r in range(1, rounds + 1) if cell.result(r).is_file()}
     gaps = [r for r in range(1, rounds + 1) if any(arm not in recorded.get(r, {}) for arm in arms)]
     if not recorded or not gaps:
         return False
     r = gaps[0]
     lacking = [arm for arm in arms if arm not in recorded.get(r, {})]
-    needs = [cell.root / "data" / "round0" / "meta"] if r == 1 else [cell.policy(f"{arm}_r{r - 1}") for arm in lacking]
-    if all(path.is_dir() for path in needs):
+    if r == 1 and ((cell.root / "data" / "round0" / "meta").is_dir() or buffer_reproduces(cell, recorded.get(1, {}))):
+        return False
+    if r > 1 and all(cell.policy(f"{arm}_r{r - 1}").is_dir() for arm in lacking):
         return False
     for r in recorded:
         cell.result(r).unlink()
     return True
+
+
+def buffer_reproduces(cell: Cell, recorded: dict[str, list[bool]]) -> bool:
+    """Rebuild a cell's gone round-0 buffer, retrain on it the first critic-free arm of `WITNESS_ARMS`
+    that its round 1 records, and say whether that arm's evaluation repeats the recorded one episode
+    for episode. If it does, the rebuilt buffer is taken for the recorded one, and arms added on it
+    pair with the recorded arms (the rerun of sweep-into s1 reproduced all seven of its arms so)."""
+    witness = next((arm for arm in WITNESS_ARMS if arm in recorded), None)
+    if witness is None:
+        return False
+    success = cell.evaluate(cell.arm(witness, cell.buffer(), {}, "r1"), f"{witness}_r1")
+    same = success == recorded[witness]
+    say(f"{cell.task} seed {cell.seed}: the rebuilt buffer's {witness} {'repeats' if same else 'does not repeat'} "
+        f"its recorded round 1 ({np.mean(success):.2f}, recorded {np.mean(recorded[witness]):.2f})")
+    return same
 
 
 def cell_order(recorded: dict, arms: list[str], rounds: int) -> int:
