@@ -50,7 +50,8 @@ run again. A cell with only some rounds (or some arms of a round) recorded, and 
 build on gone, runs again whole, and its new
 results replace the recorded ones, unless only the round-0 buffer is gone: it is rebuilt, and when a
 recorded critic-free arm retrained on it repeats its evaluation episode for episode, the recorded
-results stay and only the added arms run (``buffer_reproduces``). Training is bit-reproducible on one machine but not across
+results stay and only the added arms run (``buffer_reproduces``: bc and filtered BC, one of them
+with both outcomes). Training is bit-reproducible on one machine but not across
 machines (measured: the same commands gave other policies in another session), so a round 2 built on
 retrained round-1 policies would not follow from the recorded round 1. Cells run whole, all rounds in
 one job, so a stopped run loses only its unfinished cell-rounds. The
@@ -129,8 +130,8 @@ PRESETS = {
 }  # fmt: skip
 EPISODE_LENGTH = 60
 _print_lock = threading.Lock()
-# The arms that check a rebuilt buffer (`buffer_reproduces`): no critic, so one policy's cost; bc
-# first, as it trains on every episode of the buffer.
+# The arms that check a rebuilt buffer (`buffer_reproduces`): no critic, so a policy's cost each;
+# bc trains on every episode of the buffer, filtered BC on its successes.
 WITNESS_ARMS = ("bc", "filtered_bc")
 
 
@@ -375,18 +376,22 @@ def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
 
 
 def buffer_reproduces(cell: Cell, recorded: dict[str, list[bool]]) -> bool:
-    """Rebuild a cell's gone round-0 buffer, retrain on it the first critic-free arm of `WITNESS_ARMS`
-    that its round 1 records, and say whether that arm's evaluation repeats the recorded one episode
-    for episode. If it does, the rebuilt buffer is taken for the recorded one, and arms added on it
-    pair with the recorded arms (the rerun of sweep-into s1 reproduced all seven of its arms so)."""
-    witness = next((arm for arm in WITNESS_ARMS if arm in recorded), None)
-    if witness is None:
+    """Rebuild a cell's gone round-0 buffer, retrain on it the critic-free arms (`WITNESS_ARMS`) that
+    its round 1 records, and say whether each repeats its recorded evaluation episode for episode.
+    If all do, the rebuilt buffer is taken for the recorded one, and arms added on it pair with the
+    recorded arms (the rerun of sweep-into s1 reproduced all seven of its arms so). A record of one
+    outcome only (0 of 50) would repeat with many other policies, so at least one must hold both."""
+    witnesses = [arm for arm in WITNESS_ARMS if arm in recorded]
+    if not any(len(set(recorded[arm])) == 2 for arm in witnesses):
         return False
-    success = cell.evaluate(cell.arm(witness, cell.buffer(), {}, "r1"), f"{witness}_r1")
-    same = success == recorded[witness]
-    say(f"{cell.task} seed {cell.seed}: the rebuilt buffer's {witness} {'repeats' if same else 'does not repeat'} "
-        f"its recorded round 1 ({np.mean(success):.2f}, recorded {np.mean(recorded[witness]):.2f})")
-    return same
+    for arm in witnesses:
+        success = cell.evaluate(cell.arm(arm, cell.buffer(), {}, "r1"), f"{arm}_r1")
+        same = success == recorded[arm]
+        say(f"{cell.task} seed {cell.seed}: the rebuilt buffer's {arm} {'repeats' if same else 'does not repeat'} "
+            f"its recorded round 1 ({np.mean(success):.2f}, recorded {np.mean(recorded[arm]):.2f})")
+        if not same:
+            return False
+    return True
 
 
 def cell_order(recorded: dict, arms: list[str], rounds: int) -> int:

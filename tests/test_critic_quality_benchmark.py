@@ -312,37 +312,42 @@ def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy,
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=2)
     assert not cell.result(1).exists() and not cell.result(2).exists()
     offpolicy.write_json_atomic(cell.result(1), {"bc": [True]})  # round 1 lacks an arm: needs the round-0 buffer
-    # (gone, a rebuilt one is checked by retraining bc, which the fake evaluates to [False, True]: no repeat)
+    # (gone: bc's record of one outcome cannot check a rebuilt one)
     (cell.root / "data" / "round0" / "meta").mkdir(parents=True)
     assert not offpolicy.drop_stale_rounds(cell, arms, rounds=1)
     shutil.rmtree(cell.root / "data" / "round0")
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and not cell.result(1).exists()
 
 
-def test_offpolicy_a_gone_buffer_is_rebuilt_and_kept_when_a_critic_free_arm_repeats_its_round(offpolicy, fake_cell, tmp_path):
-    """A cell recorded without an added arm, its round-0 buffer gone: the buffer is rebuilt and a
-    recorded critic-free arm (bc first) retrained on it; if that arm's evaluation repeats the recorded
-    one episode for episode the recorded rounds stay, else the cell runs again whole."""
+def test_offpolicy_a_gone_buffer_is_rebuilt_and_kept_when_the_critic_free_arms_repeat_their_round(offpolicy, fake_cell, tmp_path):
+    """A cell recorded without an added arm, its round-0 buffer gone: the buffer is rebuilt and the
+    recorded critic-free arms retrained on it; if each repeats its recorded evaluation episode for
+    episode (and one of those records holds both outcomes) the recorded rounds stay, else the cell
+    runs again whole."""
     cell, arms = fake_cell("t", 0, {}, tmp_path), ["bc", "filtered_bc", "awr_wcm"]
     choice = {"estimator": "mc", "normalize": "per_task"}
-    recorded = {"bc": [False, True], "filtered_bc": [True, True]}  # the fake evaluates bc to [False, True]
+    recorded = {"bc": [False, True], "filtered_bc": [False, True]}  # the fake evaluates both to [False, True]
     offpolicy.write_json_atomic(cell.result(1), recorded)
     offpolicy.write_json_atomic(cell.result(2), recorded)
     assert not offpolicy.drop_stale_rounds(cell, arms, rounds=2)
-    assert fake_cell.calls == [("arm", "bc", "r1")]  # the witness alone was retrained
+    assert fake_cell.calls == [("arm", "bc", "r1"), ("arm", "filtered_bc", "r1")]  # the witnesses alone were retrained
     assert json.loads(cell.result(2).read_text()) == recorded
     fake_cell.calls.clear()
     assert offpolicy.run_round(cell, arms, 1, choice) == {**recorded, "awr_wcm": [True, True]}
     assert [c for c in fake_cell.calls if c[0] == "arm"] == [("arm", "awr_wcm", "r1")]  # only the added arm
 
-    for r in (1, 2):  # a witness that does not repeat: the recorded rounds are forgotten
-        offpolicy.write_json_atomic(cell.result(r), {"filtered_bc": [False, False]})
-    fake_cell.calls.clear()
-    assert offpolicy.drop_stale_rounds(cell, arms, rounds=2)
-    assert fake_cell.calls == [("arm", "filtered_bc", "r1")] and not cell.result(1).exists() and not cell.result(2).exists()
-    offpolicy.write_json_atomic(cell.result(1), {"awr_wcm": [True, True]})  # no critic-free arm: nothing to check with
-    fake_cell.calls.clear()
-    assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and fake_cell.calls == []
+    def dropped(round1: dict) -> bool:
+        for r in (1, 2):
+            offpolicy.write_json_atomic(cell.result(r), round1)
+        fake_cell.calls.clear()
+        out = offpolicy.drop_stale_rounds(cell, arms, rounds=2)
+        assert out == (not cell.result(1).exists()) == (not cell.result(2).exists())
+        return out
+
+    assert dropped({"bc": [False, True], "filtered_bc": [True, True]})  # filtered BC does not repeat
+    assert fake_cell.calls == [("arm", "bc", "r1"), ("arm", "filtered_bc", "r1")]
+    assert dropped({"bc": [False, False]}) and fake_cell.calls == []  # one outcome only: it proves nothing
+    assert dropped({"awr_wcm": [True, True]}) and fake_cell.calls == []  # no critic-free arm to check with
 
 
 @pytest.fixture
