@@ -48,8 +48,8 @@ The ``--json`` of an earlier run with the same settings is also a resume point w
 is gone (another machine, a fresh checkout): its recorded cells and development selection are not
 run again. A cell with only some rounds (or some arms of a round) recorded, and the policies those
 build on gone, runs again whole, and its new
-results replace the recorded ones, unless only the round-0 buffer is gone: it is rebuilt, and when a
-recorded critic-free arm retrained on it repeats its evaluation episode for episode, the recorded
+results replace the recorded ones, unless only the round-0 buffer is gone: it is rebuilt, and when the
+recorded critic-free arms retrained on it repeat their evaluations episode for episode, the recorded
 results stay and only the added arms run (``buffer_reproduces``: bc and filtered BC, one of them
 with both outcomes). Training is bit-reproducible on one machine but not across
 machines (measured: the same commands gave other policies in another session), so a round 2 built on

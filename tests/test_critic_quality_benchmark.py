@@ -312,10 +312,9 @@ def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy,
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=2)
     assert not cell.result(1).exists() and not cell.result(2).exists()
     offpolicy.write_json_atomic(cell.result(1), {"bc": [True]})  # round 1 lacks an arm: needs the round-0 buffer
-    # (gone: bc's record of one outcome cannot check a rebuilt one)
     (cell.root / "data" / "round0" / "meta").mkdir(parents=True)
     assert not offpolicy.drop_stale_rounds(cell, arms, rounds=1)
-    shutil.rmtree(cell.root / "data" / "round0")
+    shutil.rmtree(cell.root / "data" / "round0")  # gone, and bc's record of one outcome cannot check a rebuilt one
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and not cell.result(1).exists()
 
 
