@@ -384,8 +384,9 @@ def buffer_reproduces(cell: Cell, recorded: dict[str, list[bool]]) -> bool:
     witnesses = [arm for arm in WITNESS_ARMS if arm in recorded]
     if not any(len(set(recorded[arm])) == 2 for arm in witnesses):
         return False
+    buffer = cell.buffer()  # rebuilt once, for every witness
     for arm in witnesses:
-        success = cell.evaluate(cell.arm(arm, cell.buffer(), {}, "r1"), f"{arm}_r1")
+        success = cell.evaluate(cell.arm(arm, buffer, {}, "r1"), f"{arm}_r1")
         same = success == recorded[arm]
         say(f"{cell.task} seed {cell.seed}: the rebuilt buffer's {arm} {'repeats' if same else 'does not repeat'} "
             f"its recorded round 1 ({np.mean(success):.2f}, recorded {np.mean(recorded[arm]):.2f})")
