@@ -26,6 +26,8 @@ For each task and seed (each gets its own buffer, critics and policies; ACT read
    policy trained again (from scratch, same steps).
 4. **Evaluation** of every policy with LeRobot's own ``lerobot-eval`` (deterministic: ACT's mean
    chunk), ``--eval_episodes`` episodes from reset seeds that neither the buffer nor any rollout used.
+   The SFT policy is evaluated so too, as round 0 (``SFT_ARM``): the policy the loop starts from, so
+   that ``gain_over_sft`` says whether post-training improved it.
 
 **The estimator is chosen on a development task only** (``--dev_task``, seed 0, never reported),
 with the WCM critic and AWR, in two stages: N-step with N in {1, 5, 10}, Monte Carlo and GAE(λ=0.95),
@@ -59,7 +61,8 @@ report gives per task and arm the mean and sample std (ddof=1) over seeds and a 
 over all evaluation episodes, and for each adjacent pair of the order the issue hopes for
 (``GOAL_PAIRS``) the success difference with a 95% paired hierarchical bootstrap interval
 (``ranking``: every arm of a cell is evaluated from the same resets), and for each arm the same
-interval on its round-to-round difference (``loop_gain``: does one more turn of the loop help?).
+interval on its round-to-round difference (``loop_gain``: does one more turn of the loop help?)
+and on its difference from the SFT policy (``gain_over_sft``: is the post-trained policy better?).
 ``--jobs 2`` runs two cells side by side (one per core), ``--arm_jobs 2`` a cell's arms, and
 ``--cells TASK:SEED ...`` only those cells (a cell whole in one session, on both cores). ``--markdown --json PATH`` prints the
 README's tables from a results JSON. With ``--choice`` nothing is chosen, so the development task
@@ -93,6 +96,8 @@ ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "
 # filtered_rwr (the successes weighted by their return alone, no critic) is the control that says
 # what filtered AWR's critics add: on the dev task it fell below filtered BC, so it is in the grid.
 DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
+# Round 0's one arm: the SFT policy that collected the buffer's rollouts, where the loop starts.
+SFT_ARM = "sft"
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
               "gae": ["--gae_lambda=0.95"]}  # fmt: skip
 NORMALIZATIONS = ("per_task", "per_episode")
@@ -181,9 +186,13 @@ class Cell:
                  f"--tasks=[{self.task}]", f"--episodes_per_kind={self.cfg['episodes_per_kind']}", "--obs_type=state",
                  f"--demo_noise=[{noise}]", f"--seed={self.seed}", f"--max_steps={EPISODE_LENGTH}"], self.log("make_dataset"))
         if not done(merged):
-            sft = self.train_policy("sft", gen, "local/gen", [f"--dataset.episodes={successes_flag(gen)}"], "weighted_act")
-            self.collect(sft, gen, merged, self.cfg["sft_rollouts"], SFT_ROLLOUT_SEED + self.seed, "sft_rollouts")
+            self.collect(self.sft(), gen, merged, self.cfg["sft_rollouts"], SFT_ROLLOUT_SEED + self.seed, "sft_rollouts")
         return merged
+
+    def sft(self) -> Path:
+        """The SFT policy: ACT on the generated successes (call `buffer` first, which generates them)."""
+        gen = self.root / "data" / "generated"
+        return self.train_policy(SFT_ARM, gen, "local/gen", [f"--dataset.episodes={successes_flag(gen)}"], "weighted_act")
 
     def collect(self, policy: Path, buffer: Path, out: Path, episodes: int, seed: int, name: str) -> None:
         if not done(out):
@@ -245,6 +254,9 @@ class Cell:
 
     def arm(self, arm: str, buffer: Path, choice: dict, tag: str) -> Path:
         """Train `arm` on `buffer` (unlabelled) with the frozen `choice` (estimator, normalize, beta)."""
+        if arm == SFT_ARM:  # the round-0 buffer holds its rollouts
+            self.buffer()
+            return self.sft()
         returns = self.returns(buffer)
         if arm == "bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
@@ -282,6 +294,11 @@ def split_arm(arm: str) -> tuple[str, str | None]:
     return arm, None
 
 
+def round_arms(r: int, arms: list[str]) -> list[str]:
+    """Round `r`'s arms: round 0 is the SFT policy alone, the others every arm of the grid."""
+    return [SFT_ARM] if r == 0 else arms
+
+
 def critic_names(arms: list[str]) -> list[str]:
     """The critics the arms use, in order, once each (the arms of one critic share it)."""
     return list(dict.fromkeys(c for c in (split_arm(a)[1] for a in arms) if c is not None))
@@ -299,8 +316,8 @@ def prepare(cell: Cell, arms: list[str]) -> None:
 
 
 def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) -> dict[str, list[bool]]:
-    """Round `r` of every arm (round r > 1 needs round r - 1's policies), `jobs` arms side by side;
-    returns {arm: per-episode successes}. Arms the round's result file already holds are not run again."""
+    """Round `r` of every arm (round r > 1 needs round r - 1's policies; round 0 is `SFT_ARM`), `jobs`
+    arms side by side; returns {arm: per-episode successes}. Arms the round's result file already holds are not run again."""
     result_file = cell.result(r)
     recorded = json.loads(result_file.read_text()) if result_file.is_file() else {}
     missing = [arm for arm in arms if arm not in recorded]
@@ -312,7 +329,7 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
             cell.advantages(cell.critic(name, returns), returns, choice["estimator"], choice["normalize"])
 
     def one(arm: str) -> list[bool]:
-        buffer = cell.buffer() if r == 1 else cell.root / "data" / f"round{r - 1}_{arm}"
+        buffer = cell.buffer() if r <= 1 else cell.root / "data" / f"round{r - 1}_{arm}"
         if r > 1:  # the previous round's policy collects rollouts into the previous round's buffer
             before = cell.buffer() if r == 2 else cell.root / "data" / f"round{r - 2}_{arm}"
             previous = cell.arm(arm, before, choice, f"r{r - 1}")
@@ -357,16 +374,19 @@ def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
     """Forget a partly recorded cell's results when what its unrecorded arm-rounds build on is gone
     (module docstring: retrained policies are another draw); returns whether it did.
 
-    A cell is partly recorded when some of its rounds, or some arms of a round, are not in its result
-    files. The first such round r needs, for each arm it lacks, that arm's round r - 1 policy (the
-    round-0 buffer when r = 1: on disk, or rebuilt and found to reproduce by `buffer_reproduces`)."""
-    recorded = {r: json.loads(cell.result(r).read_text()) for r in range(1, rounds + 1) if cell.result(r).is_file()}
-    gaps = [r for r in range(1, rounds + 1) if any(arm not in recorded.get(r, {}) for arm in arms)]
+    A cell is partly recorded when some of its rounds (round 0: the SFT policy), or some arms of a
+    round, are not in its result files. The first such round r needs, for each arm it lacks, that arm's
+    round r - 1 policy (the round-0 buffer, with the SFT policy, when r is 0 or 1: on disk, or rebuilt
+    and found to reproduce by `buffer_reproduces`)."""
+    recorded = {r: json.loads(cell.result(r).read_text()) for r in range(rounds + 1) if cell.result(r).is_file()}
+    gaps = [r for r in range(rounds + 1) if any(arm not in recorded.get(r, {}) for arm in round_arms(r, arms))]
     if not recorded or not gaps:
         return False
     r = gaps[0]
     lacking = [arm for arm in arms if arm not in recorded.get(r, {})]
-    if r == 1 and ((cell.root / "data" / "round0" / "meta").is_dir() or buffer_reproduces(cell, recorded.get(1, {}))):
+    if r == 0 and cell.policy(SFT_ARM).is_dir():
+        return False
+    if r <= 1 and ((cell.root / "data" / "round0" / "meta").is_dir() or buffer_reproduces(cell, recorded.get(1, {}))):
         return False
     if r > 1 and all(cell.policy(f"{arm}_r{r - 1}").is_dir() for arm in lacking):
         return False
@@ -398,7 +418,7 @@ def buffer_reproduces(cell: Cell, recorded: dict[str, list[bool]]) -> bool:
 def cell_order(recorded: dict, arms: list[str], rounds: int) -> int:
     """A cell's place in the queue from its recorded {round: {arm: successes}}: 0 when every arm of
     every round is recorded (it costs nothing), 1 when nothing is (fresh), 2 when only part is."""
-    if all(set(arms) <= set(recorded.get(str(r), {})) for r in range(1, rounds + 1)):
+    if all(set(round_arms(r, arms)) <= set(recorded.get(str(r), {})) for r in range(rounds + 1)):
         return 0
     return 1 if not recorded else 2
 
@@ -572,6 +592,19 @@ def loop_gain(results: dict, arms: list[str], n_boot: int = 10_000, seed: int = 
     return out
 
 
+def gain_over_sft(results: dict, arms: list[str], n_boot: int = 10_000, seed: int = 0) -> dict:
+    """Per round r >= 1 and arm: success(arm, round r) - success(SFT policy) over the cells where both
+    finished, with `paired_bootstrap`'s interval: is the post-trained policy better than the one the
+    loop starts from? Every policy of a cell is evaluated from the same reset seeds."""
+    rng = np.random.default_rng(seed)
+    out: dict = {}
+    for r in sorted({r for cells in results.values() for c in cells.values() for r in c if r != "0"}, key=int):
+        for arm in arms:
+            if cells := cell_differences(results, (r, arm), ("0", SFT_ARM)):
+                out.setdefault(r, {})[arm] = paired_bootstrap(cells, rng, n_boot)
+    return out
+
+
 def markdown(payload: dict, arms: list[str]) -> str:
     """The README's tables from a results JSON: per round, each arm's success per task and pooled
     over every task and seed that finished (mean ± sample std over cells [95% Wilson over episodes])."""
@@ -585,9 +618,10 @@ def markdown(payload: dict, arms: list[str]) -> str:
     for r, tasks in sorted(payload["table"].items()):
         names = list(tasks)
         seeds = ", ".join(f"{t} {len(next(iter(tasks[t].values()))['per_seed'])}" for t in names)
-        lines += [f"\n**Round {r}** (seeds per task: {seeds})\n", f"| arm | {' | '.join(names)} | all tasks |",
+        title = f"Round {r}" + (": the SFT policy the loop starts from" if r == "0" else "")
+        lines += [f"\n**{title}** (seeds per task: {seeds})\n", f"| arm | {' | '.join(names)} | all tasks |",
                   "|---" * (len(names) + 2) + "|"]  # fmt: skip
-        for arm in arms:
+        for arm in [SFT_ARM, *arms]:
             pooled = {f"{t}/{s}": c[r][arm] for t in names for s, c in results[t].items() if r in c and arm in c[r]}
             if not pooled:  # no cell recorded this arm in this round
                 continue
@@ -608,16 +642,23 @@ def markdown(payload: dict, arms: list[str]) -> str:
         lines += [f"\n{title}\n", "| arm | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
         for arm, d in gains.items():
             lines.append(diff_row(arm, d))
+    for r, gains in gain_over_sft(results, arms).items():
+        title = f"**Against the SFT policy, round {r}** (each arm's success minus the SFT policy's over the cells where both finished; 95% paired hierarchical bootstrap)"
+        lines += [f"\n{title}\n", "| arm | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
+        for arm, d in gains.items():
+            lines.append(diff_row(arm, d))
     return "\n".join(lines)
 
 
-def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None) -> None:
-    """Success per task, arm and round; the goal's pairs (`ranking`) per round; the dev-task phases."""
+def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
+    """Success per task, arm and round; the goal's pairs (`ranking`) per round; the dev-task phases.
+    Returns the figure, closed (a run rewrites the plot after every cell-round)."""
     from lerobot_wcm.evaluation.plots import pyplot
 
     plt = pyplot()
     tasks = sorted({t for r in table.values() for t in r})
-    rounds = sorted(table)
+    rounds = sorted(r for r in table if r != "0")  # round 0, the SFT policy, is a line to read the bars against
+    step = 0.76 / len(rounds)  # the rounds' bars of one arm side by side within its slot
     n = len(tasks) + (1 if ranks else 0) + (2 if phases else 0)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
     if ranks:
@@ -639,12 +680,14 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None) -> No
         for j, r in enumerate(rounds):
             rows = table[r].get(task, {})
             present = [a for a in names if a in rows]
-            x = np.array([names.index(a) for a in present]) + 0.38 * j
+            x = np.array([names.index(a) for a in present]) + step * j
             mean = np.array([rows[a]["success_mean"] for a in present])
             lo = mean - np.array([rows[a]["wilson95"][0] for a in present])
             hi = np.array([rows[a]["wilson95"][1] for a in present]) - mean
-            ax.bar(x, mean, 0.36, yerr=[lo, hi], capsize=2, label=f"round {r}")
-        ax.set_xticks(np.arange(len(names)) + 0.19 * (len(rounds) - 1), names, rotation=60, ha="right", fontsize=7)
+            ax.bar(x, mean, step - 0.02, yerr=[lo, hi], capsize=2, label=f"round {r}")
+        ax.set_xticks(np.arange(len(names)) + step / 2 * (len(rounds) - 1), names, rotation=60, ha="right", fontsize=7)
+        if sft := table.get("0", {}).get(task, {}).get(SFT_ARM):
+            ax.axhline(sft["success_mean"], color="gray", ls="--", lw=1, label="SFT policy (round 0)")
         ax.set_ylim(0, 1.05)
         ax.set_title(f"{task} (95% Wilson)", fontsize=9)
         ax.legend(fontsize=7)
@@ -659,6 +702,8 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None) -> No
             ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return fig
 
 
 def main() -> None:
@@ -718,18 +763,19 @@ def main() -> None:
     restore(previous, settings, out, dev)
     for task in args.tasks:  # every recorded cell-round is in --json from the first write on
         for seed in cfg["seeds"]:
-            for r in range(1, args.rounds + 1):
+            for r in range(args.rounds + 1):
                 f = Cell.under(out, task, seed, cfg).result(r)
                 if f.is_file():
                     results[task].setdefault(str(seed), {})[str(r)] = json.loads(f.read_text())
 
     def write() -> None:
-        table = report(results, args.arms)
+        table = report(results, [SFT_ARM, *args.arms])
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
         # A selection restored from an earlier --json predates its phases_n10 record: keep that run's.
         phases = (selection or {}).get("phases_n10", previous.get("phases_dev_n10", {}))
         payload = {"settings": settings, "selection": selection, "phases_dev_n10": phases, "table": table,
-                   "ranking": ranking(results), "loop_gain": loop_gain(results, args.arms), "per_episode": results}  # fmt: skip
+                   "ranking": ranking(results), "loop_gain": loop_gain(results, args.arms),
+                   "gain_over_sft": gain_over_sft(results, args.arms), "per_episode": results}  # fmt: skip
         if args.json:
             write_json_atomic(args.json, payload)
         if args.plot and table:
@@ -749,8 +795,8 @@ def main() -> None:
                 say(f"{task} seed {seed}: its recorded rounds' policies are gone; the cell runs again whole")
                 with lock:
                     results[task].pop(str(seed), None)
-            for r in range(1, args.rounds + 1):
-                res = run_round(cell, args.arms, r, chosen.result()["choice"], args.arm_jobs)
+            for r in range(args.rounds + 1):
+                res = run_round(cell, round_arms(r, args.arms), r, chosen.result()["choice"], args.arm_jobs)
                 with lock:
                     results[task].setdefault(str(seed), {})[str(r)] = res
                     write()
@@ -778,7 +824,7 @@ def main() -> None:
             write()
         for j in jobs:
             j.result()
-    table = report(results, args.arms)
+    table = report(results, [SFT_ARM, *args.arms])
     print(f"\nSuccess ({cfg['eval_episodes']} lerobot-eval episodes per seed; mean ± sample std over seeds [95% Wilson]):")
     for r, tasks in table.items():
         for task, rows in tasks.items():

@@ -2,6 +2,7 @@
 per-seed values and sample stds, written atomically."""
 
 import importlib.util
+import itertools
 import json
 import shutil
 import threading
@@ -175,6 +176,29 @@ def test_offpolicy_loop_gain_pairs_each_arms_rounds_episode_by_episode(offpolicy
     assert awr["diff"] == pytest.approx(1 - np.mean([np.mean(e) for e in episodes.values()])) and awr["p_diff_gt_0"] == 1
     text = offpolicy.markdown({"per_episode": results, "table": offpolicy.report(results, ["bc", "awr"])}, ["bc", "awr"])
     assert "**The loop's gain, round 2 - 1**" in text and "| bc | +0.000 | [+0.000, +0.000] | 0.00 | 2 |" in text
+    assert "Against the SFT policy" not in text and "Round 0" not in text  # no SFT policy recorded
+
+
+def test_offpolicy_gain_over_sft_pairs_each_arm_with_the_sft_policy_episode_by_episode(offpolicy):
+    """Round 0 is the SFT policy the loop starts from; each later round's arm is paired with it by
+    reset, and round 0 enters neither the goal's pairs nor the loop's gain."""
+    sft = [True, False] * 25
+    results = {"t": {s: {"0": {"sft": sft}, "1": {"bc": sft, "awr": [True] * 50}, "2": {"bc": [False] * 50}} for s in "01"}}
+    results["t"]["2"] = {"1": {"bc": [True] * 50}}  # no SFT record: not in the gain over it
+    out = offpolicy.gain_over_sft(results, ["bc", "awr"], n_boot=500)
+    assert set(out) == {"1", "2"} and set(out["1"]) == {"bc", "awr"} and set(out["2"]) == {"bc"}
+    assert out["1"]["bc"]["diff"] == 0 and out["1"]["bc"]["ci95"] == [0, 0] and out["1"]["bc"]["cells"] == 2
+    awr = out["1"]["awr"]  # it wins every reset the SFT policy lost, and keeps those it won
+    assert awr["diff"] == 0.5 and 0.3 < awr["ci95"][0] < 0.5 < awr["ci95"][1] < 0.7 and awr["p_diff_gt_0"] == 1
+    assert out["2"]["bc"]["diff"] == -0.5 and out["2"]["bc"]["p_diff_gt_0"] == 0
+    assert set(offpolicy.ranking(results, pairs=[("awr", "bc"), ("sft", "bc")], n_boot=100)) == {"1"}
+    assert set(offpolicy.loop_gain(results, ["sft", "bc"], n_boot=100)) == {"2 - 1"}  # no "1 - 0"
+    table = offpolicy.report(results, [offpolicy.SFT_ARM, "bc", "awr"])
+    assert set(table["0"]["t"]) == {"sft"} and table["0"]["t"]["sft"]["seeds"] == 2
+    text = offpolicy.markdown({"per_episode": results, "table": table}, ["bc", "awr"])
+    round0 = text.split("**Round 1**")[0]
+    assert "**Round 0: the SFT policy the loop starts from**" in round0 and "| sft | 0.50 ± 0.00 [" in round0
+    assert "**Against the SFT policy, round 1**" in text and "| awr | +0.500 | [+0.400, +0.600] | 1.00 | 2 |" in text
 
 
 def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(offpolicy, tmp_path):
@@ -198,6 +222,7 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
         offpolicy.restore(previous, {**settings, "arms": ["awr_wcm"]}, tmp_path, dev)
     # Of 2 rounds only round 1 is recorded, and its policies are gone: the cell must run again whole
     # (retrained round-1 policies are another draw); with them on disk, or all rounds recorded, it stays.
+    offpolicy.write_json_atomic(cell.result(0), {"sft": [True, True]})
     offpolicy.write_json_atomic(cell.result(1), {"bc": [True, False], "awr_wcm": [False, False]})
     for arm in ("bc", "awr_wcm"):
         cell.policy(f"{arm}_r1").mkdir(parents=True)
@@ -206,13 +231,14 @@ def test_offpolicy_resumes_from_an_earlier_sessions_json_without_its_outputs(off
     assert (cell.root / "result_r1.json").is_file()
     shutil.rmtree(cell.root / "policy_awr_wcm_r1")
     assert offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)
-    assert not (cell.root / "result_r1.json").exists()
+    assert not (cell.root / "result_r1.json").exists() and not cell.result(0).exists()
     assert not offpolicy.drop_stale_rounds(cell, ["bc", "awr_wcm"], rounds=2)  # nothing recorded: a fresh cell
 
 
 def test_offpolicy_cells_lacking_an_added_arm_are_not_queued_as_recorded(offpolicy):
-    whole = {"1": {"bc": [True]}, "2": {"bc": [False]}}
+    whole = {"0": {"sft": [True]}, "1": {"bc": [True]}, "2": {"bc": [False]}}
     assert offpolicy.cell_order(whole, ["bc"], rounds=2) == 0
+    assert offpolicy.cell_order({r: whole[r] for r in "12"}, ["bc"], rounds=2) == 2  # the SFT policy not evaluated
     assert offpolicy.cell_order(whole, ["bc", "filtered_rwr"], rounds=2) == 2  # both rounds, not every arm
     assert offpolicy.cell_order({"1": {"bc": [True]}}, ["bc"], rounds=2) == 2
     assert offpolicy.cell_order({}, ["bc"], rounds=2) == 1
@@ -287,6 +313,10 @@ def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantage
     assert calls[:2] == [("adv", "critic_wcm_on_round0", "mc"), ("adv", "critic_single_frame_on_round0", "mc")]
     assert sorted(c[1] for c in calls[2:]) == sorted(arms) and all(c[0] == "arm" for c in calls[2:])
     assert json.loads((tmp_path / "result_r1.json").read_text()) == out
+    calls.clear()
+    sft = offpolicy.run_round(fake_cell("t", 0, {}, tmp_path), offpolicy.round_arms(0, arms), 0, {})
+    assert sft == {"sft": [False, True]} and calls == [("arm", "sft", "r0")]  # no critic, no labelling
+    assert offpolicy.round_arms(2, arms) == arms
 
 
 def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy, fake_cell, tmp_path):
@@ -294,6 +324,7 @@ def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy,
     rerun; a cell whose lacking arms have lost what they build on runs again whole."""
     cell = fake_cell("t", 0, {}, tmp_path)
     choice = {"estimator": "mc", "normalize": "per_task"}
+    offpolicy.write_json_atomic(cell.result(0), {"sft": [True, False]})
     offpolicy.write_json_atomic(cell.result(1), {"bc": [False, False], "extra": [True]})
     out = offpolicy.run_round(cell, ["awr_wcm", "bc"], 1, choice)
     assert out == {"awr_wcm": [True, True], "bc": [False, False], "extra": [True]}  # the recorded arms are kept as is
@@ -316,6 +347,13 @@ def test_offpolicy_a_round_recorded_without_some_arms_runs_only_those(offpolicy,
     assert not offpolicy.drop_stale_rounds(cell, arms, rounds=1)
     shutil.rmtree(cell.root / "data" / "round0")  # gone, and bc's record of one outcome cannot check a rebuilt one
     assert offpolicy.drop_stale_rounds(cell, arms, rounds=1) and not cell.result(1).exists()
+    # Rounds recorded before round 0 existed: the SFT policy is evaluated if it (or the buffer) is there.
+    for r in (1, 2):
+        offpolicy.write_json_atomic(cell.result(r), {"bc": [False, False], "awr_wcm": [True, False]})
+    cell.policy("sft").mkdir(parents=True)
+    assert not offpolicy.drop_stale_rounds(cell, arms, rounds=2)
+    shutil.rmtree(cell.root / "policy_sft")
+    assert offpolicy.drop_stale_rounds(cell, arms, rounds=2) and not cell.result(2).exists()
 
 
 def test_offpolicy_a_gone_buffer_is_rebuilt_and_kept_when_the_critic_free_arms_repeat_their_round(offpolicy, fake_cell, tmp_path):
@@ -442,15 +480,21 @@ def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
 
 def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_path):
     results = {"a": {"0": {"1": {"bc": [True, False], "recap_wcm": [True, True]}, "2": {"bc": [False, False]}}}}
-    offpolicy.plot(offpolicy.report(results, ["bc", "recap_wcm"]), {}, tmp_path / "p.png")
     from lerobot_wcm.evaluation.plots import pyplot
 
-    fig = pyplot().gcf()
-    assert (tmp_path / "p.png").stat().st_size > 0
+    fig = offpolicy.plot(offpolicy.report(results, ["bc", "recap_wcm"]), {}, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 0 and fig.number not in pyplot().get_fignums()  # closed: a run plots after every round
     assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["bc", "recap_wcm"]
     bars = [[(round(b.get_x() + b.get_width() / 2, 2), b.get_height()) for b in c] for c in fig.axes[0].containers if hasattr(c, "patches")]
     assert bars == [[(0.0, 0.5), (1.0, 1.0)], [(0.38, 0.0)]]  # round 2's bar sits beside bc's, under its label
-    pyplot().close(fig)
+    # The SFT policy (round 0) is a dashed level across the panel, not a bar; three rounds share a slot.
+    results["a"]["0"]["0"] = {"sft": [True, False]}
+    results["a"]["0"]["3"] = {"bc": [True, True]}
+    fig = offpolicy.plot(offpolicy.report(results, ["sft", "bc", "recap_wcm"]), {}, tmp_path / "p.png")
+    assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["bc", "recap_wcm"]
+    assert [tuple(line.get_ydata()) for line in fig.axes[0].lines if line.get_linestyle() == "--"] == [(0.5, 0.5)]
+    edges = sorted((b.get_x(), b.get_x() + b.get_width()) for c in fig.axes[0].containers if hasattr(c, "patches") for b in c)
+    assert len(edges) == 4 and all(right < left for (_, right), (left, _) in itertools.pairwise(edges))
 
 
 def write_advantages(root, adv, frame_index=None, column="advantage"):
