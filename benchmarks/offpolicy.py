@@ -383,7 +383,7 @@ def drop_stale_rounds(cell: Cell, arms: list[str], rounds: int) -> bool:
     if not recorded or not gaps:
         return False
     r = gaps[0]
-    lacking = [arm for arm in arms if arm not in recorded.get(r, {})]
+    lacking = [arm for arm in round_arms(r, arms) if arm not in recorded.get(r, {})]
     if r == 0 and cell.policy(SFT_ARM).is_dir():
         return False
     if r <= 1 and ((cell.root / "data" / "round0" / "meta").is_dir() or buffer_reproduces(cell, recorded.get(1, {}))):
@@ -658,7 +658,7 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
     plt = pyplot()
     tasks = sorted({t for r in table.values() for t in r})
     rounds = sorted(r for r in table if r != "0")  # round 0, the SFT policy, is a line to read the bars against
-    step = 0.76 / len(rounds)  # the rounds' bars of one arm side by side within its slot
+    step = 0.76 / max(len(rounds), 1)  # the rounds' bars of one arm side by side within its slot
     n = len(tasks) + (1 if ranks else 0) + (2 if phases else 0)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
     if ranks:

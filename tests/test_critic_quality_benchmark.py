@@ -495,6 +495,9 @@ def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_
     assert [tuple(line.get_ydata()) for line in fig.axes[0].lines if line.get_linestyle() == "--"] == [(0.5, 0.5)]
     edges = sorted((b.get_x(), b.get_x() + b.get_width()) for c in fig.axes[0].containers if hasattr(c, "patches") for b in c)
     assert len(edges) == 4 and all(right < left for (_, right), (left, _) in itertools.pairwise(edges))
+    # A fresh run writes its plot after a cell's round 0 too, when the SFT policy is all there is.
+    fig = offpolicy.plot(offpolicy.report({"a": {"0": {"0": {"sft": [True]}}}}, ["sft", "bc"]), {}, tmp_path / "p.png")
+    assert [line.get_ydata()[0] for line in fig.axes[0].lines] == [1.0] and not fig.axes[0].containers
 
 
 def write_advantages(root, adv, frame_index=None, column="advantage"):
