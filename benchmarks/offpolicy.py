@@ -23,7 +23,8 @@ For each task and seed (each gets its own buffer, critics and policies; ACT read
    episodes only (does a critic add anything to the success labels?).
 3. **Round 2.** Each arm's round-1 policy collects ``--round_rollouts`` episodes, merged into the
    buffer; that arm's critic (if any) is trained again on it, the advantages relabelled and the
-   policy trained again (from scratch, same steps).
+   policy trained again (from scratch, same steps; with ``--init sft`` round 1 fine-tunes the SFT
+   policy and round r the arm's round r - 1 policy instead, as the paper's algorithms do).
 4. **Evaluation** of every policy with LeRobot's own ``lerobot-eval`` (deterministic: ACT's mean
    chunk), ``--eval_episodes`` episodes from reset seeds that neither the buffer nor any rollout used.
    The SFT policy is evaluated so too, as round 0 (``SFT_ARM``): the policy the loop starts from, so
@@ -235,11 +236,24 @@ class Cell:
         out, policy = self.root / f"policy_{name}", self.policy(name)
         if not trained(out):
             steps = self.cfg["policy_steps"]
-            run([bin_path("lerobot-train"), f"--policy.type={policy_type}", *ACT_FLAGS, f"--dataset.repo_id={repo_id}",
+            run([bin_path("lerobot-train"), *self.init_flags(name, policy_type), *ACT_FLAGS, f"--dataset.repo_id={repo_id}",
                  f"--dataset.root={data}", *extra, f"--output_dir={out}", f"--steps={steps}", "--batch_size=64",
                  "--num_workers=0", f"--log_freq={max(steps // 10, 1)}", f"--save_freq={steps}", f"--seed={self.seed}",
                  "--wandb.enable=false"], self.log(out.name))  # fmt: skip
         return policy
+
+    def init_flags(self, name: str, policy_type: str) -> list[str]:
+        """A fresh ACT of `policy_type`; with ``--init sft`` the loop fine-tunes instead, as the paper's
+        algorithms update the policy they start from: an arm's round 1 (and any other policy but the
+        SFT one) starts from the SFT policy's weights, its round r from its own round r - 1 policy."""
+        if self.cfg.get("init", "scratch") == "scratch" or name == SFT_ARM:
+            return [f"--policy.type={policy_type}"]
+        if policy_type != "weighted_act":
+            raise ValueError(f"--init sft starts every policy from the SFT policy, a weighted_act, which has no "
+                             f"{policy_type} indicator: leave the RECAP arms out of --arms, or use --init scratch")  # fmt: skip
+        arm, _, r = name.rpartition("_r")
+        start = self.policy(f"{arm}_r{int(r) - 1}") if r.isdigit() and int(r) > 1 else self.sft()
+        return [f"--policy.path={start}"]
 
     def evaluate(self, policy: Path, name: str) -> list[bool]:
         out = self.root / f"eval_{name}"
@@ -716,6 +730,9 @@ def main() -> None:
     parser.add_argument("--dev_task", default="push-v3")
     parser.add_argument("--arms", nargs="+", default=DEFAULT_ARMS, choices=ALL_ARMS)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--init", choices=["scratch", SFT_ARM], default="scratch",
+                        help="train every policy from random weights, or fine-tune: round 1 from the SFT "
+                             "policy, round r from the arm's round r - 1 policy (no RECAP arms)")
     parser.add_argument("--seeds", type=int, nargs="+")
     parser.add_argument("--choice", help="skip the development run: EST/NORM/BETA, e.g. n10/per_task/1.0")
     parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
@@ -740,7 +757,7 @@ def main() -> None:
         return
     if args.dev_task in args.tasks and not args.choice:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
-    cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {})}
+    cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {}), **({"init": args.init} if args.init != "scratch" else {})}
     unknown = set(args.cells or ()) - {f"{t}:{s}" for s in cfg["seeds"] for t in args.tasks}
     if unknown:
         parser.error(f"--cells {sorted(unknown)} are not in the grid (--tasks x --seeds); write them as TASK:SEED")

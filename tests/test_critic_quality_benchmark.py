@@ -469,6 +469,32 @@ def test_offpolicy_filtered_awr_weights_the_successes_only_with_the_critic_of_ev
         "--sample_weighting.extra_params={beta: 0.5, w_max: 20.0, column: return}"]  # fmt: skip
 
 
+def test_offpolicy_init_sft_fine_tunes_the_sft_policy_then_each_arms_previous_round(offpolicy, tmp_path, monkeypatch,
+                                                                                     tool_calls):
+    """With --init sft, round 1 starts from the SFT policy's weights and round r from the arm's round
+    r - 1 policy (the paper's loop updates its policy); the SFT policy itself, and every policy by
+    default, starts from random weights. RECAP's indicator is not in the SFT policy: refused."""
+    monkeypatch.setattr(offpolicy, "successes_flag", lambda root: "[0]")
+    choice = {"estimator": "mc", "normalize": "per_task", "beta": 1.0}
+
+    def inits(cfg: dict, arm: str, tag: str) -> dict[str, list[str]]:
+        cell = offpolicy.Cell.under(tmp_path / str(len(cfg)), "t", 0, {"critic_steps": 4, "policy_steps": 4, **cfg})
+        tool_calls.clear()
+        cell.arm(arm, cell.root / "data" / "round0", choice, tag)
+        return {Path(next(a for a in c if a.startswith("--output_dir="))).name: [a for a in c if a.startswith(("--policy.type", "--policy.path"))]
+                for c in tool_calls if Path(c[0]).name == "lerobot-train" and "--reward_model.type=wcm" not in c}  # fmt: skip
+
+    assert inits({}, "filtered_bc", "r1") == {"policy_filtered_bc_r1": ["--policy.type=weighted_act"]}
+    ft = {"init": "sft"}
+    cell = offpolicy.Cell.under(tmp_path / "1", "t", 0, ft)  # the folder `inits` gives this cfg
+    assert inits(ft, "filtered_awr_wcm", "r1") == {"policy_sft": ["--policy.type=weighted_act"],
+                                                   "policy_filtered_awr_wcm_r1": [f"--policy.path={cell.policy('sft')}"]}  # fmt: skip
+    previous = cell.policy("filtered_awr_wcm_r1")
+    assert inits(ft, "filtered_awr_wcm", "r2") == {"policy_filtered_awr_wcm_r2": [f"--policy.path={previous}"]}
+    with pytest.raises(ValueError, match="no recap_act indicator: leave the RECAP arms out of --arms"):
+        inits(ft, "recap_wcm", "r1")
+
+
 def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
     results = {"a": {"0": {"1": {"bc": [True, False], "awr_wcm": [True, True]}, "2": {"bc": [False, False]}}}}
     text = offpolicy.markdown({"per_episode": results, "table": offpolicy.report(results, ["bc", "awr_wcm"])}, ["bc", "awr_wcm"])
