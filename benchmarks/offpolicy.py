@@ -93,10 +93,14 @@ CRITIC_FLAGS = ["--reward_model.chunk_size=8", "--reward_model.dim_model=64", "-
 # Filtered AWR (AWR's weights on the success episodes only) asks whether a critic adds anything to
 # the success labels; it joined the grid after it beat AWR and matched filtered BC on the dev task.
 ALL_ARMS = ("bc", "filtered_bc", "awr_single_frame", "awr_lambda0", "awr_wcm", "recap_single_frame", "recap_lambda0",
-            "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm", "filtered_rwr")  # fmt: skip
+            "recap_wcm", "filtered_awr_single_frame", "filtered_awr_lambda0", "filtered_awr_wcm", "filtered_rwr",
+            "sft_data")  # fmt: skip
 # filtered_rwr (the successes weighted by their return alone, no critic) is the control that says
 # what filtered AWR's critics add: on the dev task it fell below filtered BC, so it is in the grid.
-DEFAULT_ARMS = [a for a in ALL_ARMS if a != "recap_lambda0"]
+# sft_data trains on the SFT policy's own data (the generated successes): afresh it is the SFT policy
+# again; with --init sft it is the SFT policy trained on for as many steps as every fine-tuned arm,
+# the control that says whether an arm's gain over the SFT policy is more than longer training.
+DEFAULT_ARMS = [a for a in ALL_ARMS if a not in ("recap_lambda0", "sft_data")]
 # Round 0's one arm: the SFT policy that collected the buffer's rollouts, where the loop starts.
 SFT_ARM = "sft"
 ESTIMATORS = {"n1": ["--n_step=1"], "n5": ["--n_step=5"], "n10": ["--n_step=10"], "mc": ["--n_step=inf"],
@@ -190,10 +194,11 @@ class Cell:
             self.collect(self.sft(), gen, merged, self.cfg["sft_rollouts"], SFT_ROLLOUT_SEED + self.seed, "sft_rollouts")
         return merged
 
-    def sft(self) -> Path:
-        """The SFT policy: ACT on the generated successes (call `buffer` first, which generates them)."""
+    def sft(self, name: str = SFT_ARM) -> Path:
+        """The SFT policy: ACT on the generated successes (call `buffer` first, which generates them);
+        another `name` trains another policy on that data (the `sft_data` arm)."""
         gen = self.root / "data" / "generated"
-        return self.train_policy(SFT_ARM, gen, "local/gen", [f"--dataset.episodes={successes_flag(gen)}"], "weighted_act")
+        return self.train_policy(name, gen, "local/gen", [f"--dataset.episodes={successes_flag(gen)}"], "weighted_act")
 
     def collect(self, policy: Path, buffer: Path, out: Path, episodes: int, seed: int, name: str) -> None:
         if not done(out):
@@ -272,6 +277,8 @@ class Cell:
             self.buffer()
             return self.sft()
         returns = self.returns(buffer)
+        if arm == "sft_data":
+            return self.sft(f"{arm}_{tag}")
         if arm == "bc":
             return self.train_policy(f"{arm}_{tag}", returns, "local/returns", [], "weighted_act")
         if arm in ("filtered_bc", "filtered_rwr"):

@@ -486,13 +486,21 @@ def test_offpolicy_init_sft_fine_tunes_the_sft_policy_then_each_arms_previous_ro
 
     assert inits({}, "filtered_bc", "r1") == {"policy_filtered_bc_r1": ["--policy.type=weighted_act"]}
     ft = {"init": "sft"}
-    cell = offpolicy.Cell.under(tmp_path / "1", "t", 0, ft)  # the folder `inits` gives this cfg
+    cell = offpolicy.Cell.under(tmp_path / "1", "t", 0, {"critic_steps": 4, "policy_steps": 4, **ft})  # `inits`' cell
     assert inits(ft, "filtered_awr_wcm", "r1") == {"policy_sft": ["--policy.type=weighted_act"],
                                                    "policy_filtered_awr_wcm_r1": [f"--policy.path={cell.policy('sft')}"]}  # fmt: skip
     previous = cell.policy("filtered_awr_wcm_r1")
     assert inits(ft, "filtered_awr_wcm", "r2") == {"policy_filtered_awr_wcm_r2": [f"--policy.path={previous}"]}
     with pytest.raises(ValueError, match="no recap_act indicator: leave the RECAP arms out of --arms"):
         inits(ft, "recap_wcm", "r1")
+    # The control for the fine-tuned arms' extra steps: the SFT policy trained on, on its own data.
+    tool_calls.clear()
+    cell.arm("sft_data", cell.root / "data" / "round0", choice, "r1")
+    (cmd,) = tool_calls
+    assert [a for a in cmd if a.startswith(("--policy.path", "--dataset."))] == [
+        f"--policy.path={cell.policy('sft')}", "--dataset.repo_id=local/gen",
+        f"--dataset.root={cell.root / 'data' / 'generated'}", "--dataset.episodes=[0]"]  # fmt: skip
+    assert "sft_data" not in offpolicy.DEFAULT_ARMS and "sft_data" in offpolicy.ALL_ARMS
 
 
 def test_offpolicy_markdown_prints_a_row_per_recorded_arm_and_round(offpolicy):
