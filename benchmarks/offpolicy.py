@@ -544,11 +544,11 @@ def screen(cell: Cell) -> dict:
 
 
 def report(results: dict, arms: list[str]) -> dict:
-    """Per round, task and arm: success_summary over the seeds that finished."""
+    """Per round, task and arm (and the SFT policy, round 0): success_summary over the seeds that finished."""
     table: dict = {}
     for r in sorted({r for cells in results.values() for c in cells.values() for r in c}):
         for task, cells in results.items():
-            for arm in arms:
+            for arm in dict.fromkeys([SFT_ARM, *arms]):
                 per_seed = {int(s): c[r][arm] for s, c in cells.items() if r in c and arm in c[r]}
                 if per_seed:
                     table.setdefault(r, {}).setdefault(task, {})[arm] = success_summary(per_seed)
@@ -649,25 +649,23 @@ def markdown(payload: dict, arms: list[str]) -> str:
             row = [cell(tasks[t][arm]) if arm in tasks[t] else "" for t in names]
             lines.append(f"| {arm} | {' | '.join(row)} | {cell(success_summary(pooled))} |")
 
-    def diff_row(name: str, d: dict) -> str:
-        signed = [f"{round(x, 9) + 0.0:+.3f}" for x in (d["diff"], *d["ci95"])]  # a float sum's -1e-17 is +0.000
-        return f"| {name} | {signed[0]} | [{signed[1]}, {signed[2]}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |"
+    def diff_table(title: str, about: str, key: str, diffs: dict) -> list[str]:
+        rows = [f"\n**{title}** ({about}; 95% paired hierarchical bootstrap)\n",
+                f"| {key} | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]  # fmt: skip
+        for name, d in diffs.items():
+            signed = [f"{round(x, 9) + 0.0:+.3f}" for x in (d["diff"], *d["ci95"])]  # a float sum's -1e-17 is +0.000
+            rows.append(f"| {name} | {signed[0]} | [{signed[1]}, {signed[2]}] | {d['p_diff_gt_0']:.2f} | {d['cells']} |")
+        return rows
 
     for r, pairs in ranking(results).items():
-        title = f"**The goal's order, round {r}** (success difference over the cells where both arms finished; 95% paired hierarchical bootstrap)"
-        lines += [f"\n{title}\n", "| pair | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
-        for pair, d in pairs.items():
-            lines.append(diff_row(pair, d))
+        lines += diff_table(f"The goal's order, round {r}", "success difference over the cells where both arms finished",
+                            "pair", pairs)  # fmt: skip
     for rounds, gains in loop_gain(results, arms).items():
-        title = f"**The loop's gain, round {rounds}** (each arm's success difference over the cells where both rounds finished; 95% paired hierarchical bootstrap)"
-        lines += [f"\n{title}\n", "| arm | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
-        for arm, d in gains.items():
-            lines.append(diff_row(arm, d))
+        lines += diff_table(f"The loop's gain, round {rounds}",
+                            "each arm's success difference over the cells where both rounds finished", "arm", gains)
     for r, gains in gain_over_sft(results, arms).items():
-        title = f"**Against the SFT policy, round {r}** (each arm's success minus the SFT policy's over the cells where both finished; 95% paired hierarchical bootstrap)"
-        lines += [f"\n{title}\n", "| arm | difference | 95% CI | P(> 0) | cells |", "|---|---|---|---|---|"]
-        for arm, d in gains.items():
-            lines.append(diff_row(arm, d))
+        lines += diff_table(f"Against the SFT policy, round {r}",
+                            "each arm's success minus the SFT policy's over the cells where both finished", "arm", gains)
     return "\n".join(lines)
 
 
@@ -793,7 +791,7 @@ def main() -> None:
                     results[task].setdefault(str(seed), {})[str(r)] = json.loads(f.read_text())
 
     def write() -> None:
-        table = report(results, [SFT_ARM, *args.arms])
+        table = report(results, args.arms)
         selection = json.loads((dev.root / "selection.json").read_text()) if (dev.root / "selection.json").is_file() else None
         # A selection restored from an earlier --json predates its phases_n10 record: keep that run's.
         phases = (selection or {}).get("phases_n10", previous.get("phases_dev_n10", {}))
@@ -848,7 +846,7 @@ def main() -> None:
             write()
         for j in jobs:
             j.result()
-    table = report(results, [SFT_ARM, *args.arms])
+    table = report(results, args.arms)
     print(f"\nSuccess ({cfg['eval_episodes']} lerobot-eval episodes per seed; mean ± sample std over seeds [95% Wilson]):")
     for r, tasks in table.items():
         for task, rows in tasks.items():
