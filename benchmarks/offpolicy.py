@@ -243,8 +243,8 @@ class Cell:
             steps = self.cfg["policy_steps"]
             run([bin_path("lerobot-train"), *self.init_flags(name, policy_type), *ACT_FLAGS, f"--dataset.repo_id={repo_id}",
                  f"--dataset.root={data}", *extra, f"--output_dir={out}", f"--steps={steps}", "--batch_size=64",
-                 "--num_workers=0", f"--log_freq={max(steps // 10, 1)}", f"--save_freq={steps}", f"--seed={self.seed}",
-                 "--wandb.enable=false"], self.log(out.name))  # fmt: skip
+                 "--num_workers=0", f"--log_freq={max(steps // 10, 1)}", f"--save_freq={self.cfg.get('save_every', steps)}",
+                 f"--seed={self.seed}", "--wandb.enable=false"], self.log(out.name))  # fmt: skip
         return policy
 
     def init_flags(self, name: str, policy_type: str) -> list[str]:
