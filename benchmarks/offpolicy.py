@@ -725,6 +725,13 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
     return fig
 
 
+def config(args: argparse.Namespace) -> dict:
+    """The run's settings: the preset, with what the flags change. A flag left at its default adds
+    nothing, so that a committed JSON's settings still match and it resumes."""
+    changed = {"seeds": args.seeds, "policy_steps": args.policy_steps, "init": args.init if args.init != "scratch" else None}
+    return {**PRESETS[args.quick], **{k: v for k, v in changed.items() if v is not None}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="a smoke run of every step (numbers are meaningless)")
@@ -739,6 +746,7 @@ def main() -> None:
                         help="train every policy from random weights, or fine-tune: round 1 from the SFT "
                              "policy, round r from the arm's round r - 1 policy (no RECAP arms)")
     parser.add_argument("--seeds", type=int, nargs="+")
+    parser.add_argument("--policy_steps", type=int, help="lerobot-train steps of every policy (default: the preset's)")
     parser.add_argument("--choice", help="skip the development run: EST/NORM/BETA, e.g. n10/per_task/1.0")
     parser.add_argument("--jobs", type=int, default=2, help="cells run side by side")
     parser.add_argument("--arm_jobs", type=int, default=1, help="arms of a cell-round run side by side")
@@ -762,7 +770,7 @@ def main() -> None:
         return
     if args.dev_task in args.tasks and not args.choice:
         parser.error(f"--dev_task {args.dev_task} is also a reported task: choose the estimator elsewhere")
-    cfg = {**PRESETS[args.quick], **({"seeds": args.seeds} if args.seeds else {}), **({"init": args.init} if args.init != "scratch" else {})}
+    cfg = config(args)
     unknown = set(args.cells or ()) - {f"{t}:{s}" for s in cfg["seeds"] for t in args.tasks}
     if unknown:
         parser.error(f"--cells {sorted(unknown)} are not in the grid (--tasks x --seeds); write them as TASK:SEED")

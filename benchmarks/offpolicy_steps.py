@@ -40,6 +40,7 @@ from offpolicy import ALL_ARMS, PRESETS, Cell, paired_bootstrap, say
 from lerobot_wcm.experiment import wilson, write_json_atomic
 
 BENCHMARK_JSON = Path(__file__).with_name("results") / "offpolicy.json"
+SATURATION = 0.9  # an arm has saturated from the first checkpoint at 90% of its best success on
 
 
 def checkpoints(run_dir: Path) -> dict[int, Path]:
@@ -63,7 +64,8 @@ def curve(cell: Cell, arm: str, buffer: Path, choice: dict) -> dict[str, list[bo
 def summarize(per_episode: dict[str, dict[str, list[bool]]], control: str, budget: int, n_boot: int = 10_000,
               seed: int = 0) -> dict:  # fmt: skip
     """Per arm and step: the success rate with its 95% Wilson interval, and, with `paired_bootstrap`'s
-    interval, the difference from `control` at the same step and from the arm's own `budget` step."""
+    interval, the difference from `control` at the same step and from the arm's own `budget` step;
+    and the step where each arm (and every arm) has saturated (`SATURATION`)."""
     rng = np.random.default_rng(seed)
 
     def diff(a: list[bool], b: list[bool]) -> dict:
@@ -77,7 +79,28 @@ def summarize(per_episode: dict[str, dict[str, list[bool]]], control: str, budge
                 out["minus_control"].setdefault(arm, {})[step] = diff(s, per_episode[control][step])
             if str(budget) in steps and step != str(budget):
                 out["over_budget"].setdefault(arm, {})[step] = diff(s, steps[str(budget)])
+    # The budget to choose: the first step where every arm has `SATURATION` of its best success.
+    out["saturated_at"] = {arm: next(int(k) for k, v in steps.items() if v["rate"] >= SATURATION * max(x["rate"] for x in steps.values()))
+                           for arm, steps in out["success"].items()}  # fmt: skip
+    out["saturated_at_all_arms"] = max(out["saturated_at"].values(), default=None)
     return out
+
+
+def markdown(payload: dict) -> str:
+    """The README's tables from a results JSON: successes per arm and checkpoint, then each arm minus
+    the control at each step (95% paired bootstrap)."""
+    summary, per_episode, control = payload["summary"], payload["per_episode"], payload["settings"]["control"]
+    steps = sorted({int(s) for arm in per_episode.values() for s in arm})
+    n = payload["settings"]["eval_episodes"]
+    lines = [f"| success of {n}, by step | {' | '.join(map(str, steps))} |", "|---" * (len(steps) + 1) + "|"]
+    for arm, rows in per_episode.items():
+        lines.append(f"| {arm} | {' | '.join(str(sum(rows[str(s)])) if str(s) in rows else '' for s in steps)} |")
+    lines += ["", f"| minus {control}, by step | {' | '.join(map(str, steps))} |", "|---" * (len(steps) + 1) + "|"]
+    for arm, rows in summary["minus_control"].items():
+        cells = [f"{rows[str(s)]['diff']:+.2f} [{rows[str(s)]['ci95'][0]:+.2f}, {rows[str(s)]['ci95'][1]:+.2f}]"
+                 if str(s) in rows else "" for s in steps]  # fmt: skip
+        lines.append(f"| {arm} | {' | '.join(cells)} |")
+    return "\n".join(lines)
 
 
 def plot(summary: dict, path: Path, budget: int, control: str):
@@ -127,7 +150,11 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="arms trained side by side")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--plot", type=Path)
+    parser.add_argument("--markdown", action="store_true", help="print the README's tables from --json and exit")
     args = parser.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(args.json.read_text())))
+        return
     if args.steps % args.every:
         parser.error(f"--steps {args.steps} is not a multiple of --every {args.every}")
     if args.choice:

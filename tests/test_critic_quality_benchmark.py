@@ -5,6 +5,7 @@ import importlib.util
 import itertools
 import json
 import shutil
+import sys
 import threading
 from pathlib import Path
 from typing import ClassVar
@@ -588,3 +589,112 @@ def test_offpolicy_advantage_correlations_pair_folders_of_one_buffer_only(offpol
     other = write_advantages(tmp_path / "other", adv, frame_index=[*range(1, 9), *range(4)])
     with pytest.raises(ValueError, match="labels other frames than .*one buffer"):
         offpolicy.advantage_correlations([a, other])
+
+
+@pytest.fixture(scope="module")
+def offpolicy_steps(offpolicy):
+    """benchmarks/offpolicy_steps.py, importing its sibling as `python benchmarks/...` finds it: the
+    `offpolicy` module of these tests, so that their fakes of its `run` apply."""
+    sys.modules["offpolicy"] = offpolicy
+    try:
+        return _load(SCRIPT.with_name("offpolicy_steps.py"))
+    finally:
+        del sys.modules["offpolicy"]
+
+
+def test_offpolicy_steps_trains_each_arm_once_and_evaluates_every_checkpoint(offpolicy, offpolicy_steps, tmp_path,
+                                                                               monkeypatch):  # fmt: skip
+    """One run per arm, saving every `save_every` steps; each checkpoint is evaluated (its success at
+    step k is a k-step run's), and a finished run is not trained again. The benchmark's own policies
+    save once, at their end."""
+    cmds: list[list[str]] = []
+
+    def fake_run(cmd, log):  # lerobot-train leaves checkpoints/<step>/ at each save, the dataset tools meta/
+        cmds.append(cmd)
+        flags = dict(a.removeprefix("--").split("=", 1) for a in cmd[1:] if a.startswith("--") and "=" in a)
+        out = Path(flags["output_dir"])
+        if "steps" not in flags:
+            (out / "meta").mkdir(parents=True)
+            (out / "meta" / "info.json").write_text("{}")
+            return
+        for step in [*range(int(flags["save_freq"]), int(flags["steps"]) + 1, int(flags["save_freq"])), "last"]:
+            (out / "checkpoints" / (step if step == "last" else f"{step:06d}") / "pretrained_model").mkdir(parents=True)
+
+    monkeypatch.setattr(offpolicy, "run", fake_run)
+    monkeypatch.setattr(offpolicy, "successes_flag", lambda root: "[0]")
+    evaluated = []
+
+    class Scored(offpolicy.Cell):
+        def evaluate(self, policy, name):
+            evaluated.append((policy.parent.name, name))
+            return [int(policy.parent.name) >= 20, True]
+
+    cell = Scored.under(tmp_path, "t", 0, {"critic_steps": 4, "policy_steps": 30, "save_every": 10})
+    buffer = cell.root / "data" / "round0"
+    out = offpolicy_steps.curve(cell, "sft_data", buffer, {})
+    assert out == {"10": [False, True], "20": [True, True], "30": [True, True]}
+    assert evaluated == [(f"0000{k}0", f"sft_data_steps30_at{k}0") for k in (1, 2, 3)]
+    (train,) = [c for c in cmds if Path(c[0]).name == "lerobot-train"]
+    assert {"--steps=30", "--save_freq=10", f"--output_dir={cell.root / 'policy_sft_data_steps30'}"} <= set(train)
+    cmds.clear()
+    assert offpolicy_steps.curve(cell, "sft_data", buffer, {}) == out and cmds == []  # resumed: nothing trains again
+    plain = Scored.under(tmp_path / "plain", "t", 0, {"critic_steps": 4, "policy_steps": 30})
+    assert list(offpolicy_steps.curve(plain, "filtered_bc", buffer, {})) == ["30"]
+    assert "--save_freq=30" in next(c for c in cmds if Path(c[0]).name == "lerobot-train")
+    assert list(offpolicy_steps.checkpoints(cell.root / "policy_sft_data_steps30")) == [10, 20, 30]  # not "last"
+
+
+def test_offpolicy_steps_pairs_each_checkpoint_with_the_control_and_the_arms_budget_step(offpolicy_steps):
+    per_episode = {"c": {"10": [False, False, True, True], "20": [True] * 4},
+                   "a": {"10": [True, False, True, True], "20": [True, True, False, True], "30": [True] * 4}}  # fmt: skip
+    out = offpolicy_steps.summarize(per_episode, control="c", budget=10, n_boot=2000)
+    assert out["success"]["a"]["10"] == {"rate": 0.75, "wilson95": pytest.approx(list(offpolicy_steps.wilson(3, 4)))}
+    minus = out["minus_control"]
+    assert list(minus) == ["a"] and list(minus["a"]) == ["10", "20"]  # the control has no step 30
+    assert (minus["a"]["10"]["diff"], minus["a"]["20"]["diff"]) == (pytest.approx(0.25), pytest.approx(-0.25))
+    lo, hi = minus["a"]["10"]["ci95"]
+    assert 0 <= lo < 0.25 < hi <= 1  # episode pairs (+1, 0, 0, 0): no draw of them is below 0 or above 1
+    over = out["over_budget"]
+    assert {arm: {s: d["diff"] for s, d in steps.items()} for arm, steps in over.items()} == {
+        "c": {"20": pytest.approx(0.5)}, "a": {"20": pytest.approx(0.0), "30": pytest.approx(0.25)}}  # fmt: skip
+    # c is at its best (1.0) from step 20; a's 0.75 is below 0.9 of its best (1.0, at step 30).
+    assert out["saturated_at"] == {"c": 20, "a": 30} and out["saturated_at_all_arms"] == 30
+    low = offpolicy_steps.summarize({"a": {"10": [True] * 9 + [False], "20": [True] * 10}}, "a", 10, n_boot=10)
+    assert low["saturated_at"] == {"a": 10}  # 0.9 of the best is saturated
+
+
+def test_offpolicy_steps_plot_draws_a_curve_per_arm_and_its_pairs(offpolicy_steps, tmp_path):
+    import warnings
+
+    from lerobot_wcm.evaluation.plots import pyplot
+
+    per_episode = {"c": {"10": [False, True], "20": [True, True]}, "a": {"10": [True, True], "20": [False, True]}}
+    fig = offpolicy_steps.plot(offpolicy_steps.summarize(per_episode, "c", 10, n_boot=100), tmp_path / "s.png", 10, "c")
+    assert (tmp_path / "s.png").stat().st_size > 0 and fig.number not in pyplot().get_fignums()
+    curves = [(line.get_label(), tuple(line.get_ydata())) for line in fig.axes[0].lines if not line.get_label().startswith("_")]
+    assert curves == [("c", (0.5, 1.0)), ("a", (1.0, 0.5))]
+    assert [c.get_label() for c in fig.axes[1].containers] == ["a"]
+    with warnings.catch_warnings():  # the first arm to finish is plotted alone, with no pair yet
+        warnings.simplefilter("error")
+        offpolicy_steps.plot(offpolicy_steps.summarize({"c": per_episode["c"]}, "c", 10), tmp_path / "s.png", 10, "c")
+
+
+def test_offpolicy_steps_markdown_prints_successes_and_pairs_by_step(offpolicy_steps):
+    per_episode = {"c": {"10": [False, True], "20": [True, True]}, "a": {"10": [True, True], "20": [False, True], "30": [True, False]}}
+    payload = {"settings": {"control": "c", "eval_episodes": 2}, "per_episode": per_episode,
+               "summary": offpolicy_steps.summarize(per_episode, "c", 10, n_boot=100)}  # fmt: skip
+    lines = offpolicy_steps.markdown(payload).splitlines()
+    assert lines[:4] == ["| success of 2, by step | 10 | 20 | 30 |", "|---|---|---|---|", "| c | 1 | 2 |  |", "| a | 2 | 1 | 1 |"]
+    assert lines[5] == "| minus c, by step | 10 | 20 | 30 |" and lines[7].startswith("| a | +0.50 [") and lines[7].endswith("|  |")
+
+
+def test_offpolicy_flags_left_at_their_defaults_keep_the_committed_jsons_settings(offpolicy):
+    """A flag adds a setting only when it changes one, so the committed results still resume; a new
+    policy budget is a new run (its own --json)."""
+    from argparse import Namespace
+
+    default = Namespace(quick=False, seeds=None, policy_steps=None, init="scratch")
+    committed = json.loads((SCRIPT.parent / "results" / "offpolicy.json").read_text())["settings"]
+    assert offpolicy.config(default) == {k: v for k, v in committed.items() if k not in ("arms", "rounds", "tasks", "dev_task")}
+    changed = offpolicy.config(Namespace(quick=False, seeds=[1], policy_steps=5000, init="sft"))
+    assert changed == {**offpolicy.PRESETS[False], "seeds": [1], "policy_steps": 5000, "init": "sft"}
