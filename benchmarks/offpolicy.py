@@ -15,7 +15,9 @@ For each task and seed (each gets its own buffer, critics and policies; ACT read
    This is the paper's buffer: SFT data, rollouts and typical failures.
 2. **Round 1.** ``label-returns``; three critics with ``lerobot-train --reward_model.type=wcm``
    (``CRITICS``: single-frame, history with λ=0, WCM); ``label-advantages`` with the frozen
-   estimator; then one policy per arm (``ARMS``), all ACT of the same size, steps and seed:
+   estimator; then one policy per arm (``ARMS``), all ACT of the same size, seed and steps
+   (``--policy_steps``, the preset's 1,000 by default; ``benchmarks/offpolicy_steps.py`` measures
+   success against steps on one cell, to choose it):
    ``bc`` (every episode), ``filtered_bc`` (the success episodes), ``awr_<critic>``
    (``weighted_act``, ``--sample_weighting.type=awr``) and ``recap_<critic>`` (``recap_act``, the
    advantage indicator, dropout 0.3, conditioned on positive at inference), and

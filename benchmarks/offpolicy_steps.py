@@ -110,17 +110,18 @@ def plot(summary: dict, path: Path, budget: int, control: str):
 
     plt = pyplot()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.8))
+    color = {arm: f"C{i}" for i, arm in enumerate(summary["success"])}  # an arm's colour in both panels
     for arm, steps in summary["success"].items():
         x = np.array([int(s) for s in steps])
         rate = np.array([v["rate"] for v in steps.values()])
         lo, hi = np.array([v["wilson95"] for v in steps.values()]).T
-        (line,) = ax.plot(x, rate, marker="o", label=arm)
-        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.12)
+        ax.plot(x, rate, marker="o", label=arm, color=color[arm])
+        ax.fill_between(x, lo, hi, color=color[arm], alpha=0.12)
     for j, (arm, steps) in enumerate(summary["minus_control"].items()):
         x = np.array([int(s) for s in steps]) + 60 * (j - (len(summary["minus_control"]) - 1) / 2)  # side by side
         d = np.array([v["diff"] for v in steps.values()])
         err = np.abs(np.array([v["ci95"] for v in steps.values()]).T - d)
-        bx.errorbar(x, d, yerr=err, fmt="o", capsize=2, label=arm)
+        bx.errorbar(x, d, yerr=err, fmt="o", capsize=2, label=arm, color=color[arm])
     for a in (ax, bx):
         a.axvline(budget, color="gray", ls="--", lw=1)
         a.set_xlabel("policy training steps (dashed: the benchmark's budget)")
