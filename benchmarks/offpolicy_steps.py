@@ -6,7 +6,8 @@
 
 ``benchmarks/offpolicy.py`` trains every policy for ``policy_steps`` (1,000). On its development cell
 the SFT policy trained on for another 1,000 steps on its own data rose from 10 to 25 of 50, as much
-as any post-trained arm did: the budget, not the critic, may be what limits the arms. This script
+as any post-trained arm did: the budget, not the critic, may be what limits the arms (measured here:
+every arm saturates by 4,000 steps, ``benchmarks/results/offpolicy_steps.json``). This script
 trains each arm of one benchmark cell once, for ``--steps``, keeping a checkpoint every ``--every``
 steps, on that cell's round-0 buffer (``benchmarks/offpolicy.py``'s ``--out_dir``; built at the
 benchmark's settings when absent) with the benchmark's frozen estimator (``--choice``), and
