@@ -674,6 +674,8 @@ def test_offpolicy_steps_plot_draws_a_curve_per_arm_and_its_pairs(offpolicy_step
     curves = [(line.get_label(), tuple(line.get_ydata())) for line in fig.axes[0].lines if not line.get_label().startswith("_")]
     assert curves == [("c", (0.5, 1.0)), ("a", (1.0, 0.5))]
     assert [c.get_label() for c in fig.axes[1].containers] == ["a"]
+    colour = {line.get_label(): line.get_color() for line in fig.axes[0].lines}
+    assert fig.axes[1].containers[0].lines[0].get_color() == colour["a"] != colour["c"]  # an arm's colour in both
     with warnings.catch_warnings():  # the first arm to finish is plotted alone, with no pair yet
         warnings.simplefilter("error")
         offpolicy_steps.plot(offpolicy_steps.summarize({"c": per_episode["c"]}, "c", 10), tmp_path / "s.png", 10, "c")
