@@ -41,7 +41,7 @@ from offpolicy import ALL_ARMS, PRESETS, Cell, paired_bootstrap, say
 from lerobot_wcm.experiment import wilson, write_json_atomic
 
 BENCHMARK_JSON = Path(__file__).with_name("results") / "offpolicy.json"
-SATURATION = 0.9  # an arm has saturated from the first checkpoint at 90% of its best success on
+SATURATION = 0.9  # an arm has saturated from its first checkpoint at 90% of its best success
 
 
 def checkpoints(run_dir: Path) -> dict[int, Path]:
