@@ -727,6 +727,12 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
     return fig
 
 
+def parse_choice(text: str) -> dict:
+    """``--choice EST/NORM/BETA`` as the selection records it, e.g. ``mc/per_task/1.0``."""
+    est, norm, beta = text.split("/")
+    return {"estimator": est, "normalize": norm, "beta": float(beta)}
+
+
 def config(args: argparse.Namespace) -> dict:
     """The run's settings: the preset, with what the flags change. A flag left at its default adds
     nothing, so that a committed JSON's settings still match and it resumes."""
@@ -816,8 +822,8 @@ def main() -> None:
     lock = threading.Lock()
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
         if args.choice:
-            est, norm, beta = args.choice.split("/")
-            chosen = pool.submit(lambda: {"choice": {"estimator": est, "normalize": norm, "beta": float(beta)}})
+            given = parse_choice(args.choice)  # here, so that a malformed --choice fails before any job
+            chosen = pool.submit(lambda: {"choice": given})
         else:
             chosen = pool.submit(select_estimator, dev)  # first, so that no cell waits on a queued job
 

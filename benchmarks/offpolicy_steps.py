@@ -36,7 +36,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from offpolicy import ALL_ARMS, PRESETS, Cell, paired_bootstrap, say
+from offpolicy import ALL_ARMS, PRESETS, Cell, paired_bootstrap, parse_choice, say
 
 from lerobot_wcm.experiment import wilson, write_json_atomic
 
@@ -50,14 +50,18 @@ def checkpoints(run_dir: Path) -> dict[int, Path]:
     return dict(sorted(found.items()))
 
 
+def tag(cell: Cell) -> str:
+    """The name of a curve's runs and evaluations: one run per arm and step budget."""
+    return f"steps{cell.cfg['policy_steps']}"
+
+
 def curve(cell: Cell, arm: str, buffer: Path, choice: dict) -> dict[str, list[bool]]:
     """Train `arm` on `buffer` for the cell's ``policy_steps`` and evaluate every checkpoint:
     {step: per-episode successes}."""
-    tag = f"steps{cell.cfg['policy_steps']}"
-    run_dir = cell.arm(arm, buffer, choice, tag).parents[2]
+    run_dir = cell.arm(arm, buffer, choice, tag(cell)).parents[2]
     out = {}
     for step, policy in checkpoints(run_dir).items():
-        out[str(step)] = cell.evaluate(policy, f"{arm}_{tag}_at{step}")
+        out[str(step)] = cell.evaluate(policy, f"{arm}_{tag(cell)}_at{step}")
         say(f"{cell.task} seed {cell.seed} {arm:<26} step {step:>6}: success {np.mean(out[str(step)]):.2f}")
     return out
 
@@ -159,11 +163,7 @@ def main() -> None:
         return
     if args.steps % args.every:
         parser.error(f"--steps {args.steps} is not a multiple of --every {args.every}")
-    if args.choice:
-        est, norm, beta = args.choice.split("/")
-        choice = {"estimator": est, "normalize": norm, "beta": float(beta)}
-    else:
-        choice = json.loads(BENCHMARK_JSON.read_text())["selection"]["choice"]
+    choice = parse_choice(args.choice) if args.choice else json.loads(BENCHMARK_JSON.read_text())["selection"]["choice"]
     start = time.perf_counter()
     base = Cell.under(args.out_dir / "full", args.task, args.seed, PRESETS[False])
     budget = base.cfg["policy_steps"]
@@ -179,7 +179,7 @@ def main() -> None:
         summary = summarize(results, args.control, budget)
         same = None
         if "sft_data" in results and str(budget) in results["sft_data"]:
-            ckpt = checkpoints(cell.root / f"policy_sft_data_steps{args.steps}")[budget]
+            ckpt = checkpoints(cell.policy(f"sft_data_{tag(cell)}").parents[2])[budget]
             same = filecmp.cmp(ckpt / "model.safetensors", base.sft() / "model.safetensors", shallow=False)
         payload = {"settings": settings, "budget_checkpoint_is_the_sft_policy": same, "summary": summary,
                    "sft_policy": sft, "per_episode": results}  # fmt: skip
@@ -197,8 +197,8 @@ def main() -> None:
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
         for job in [pool.submit(one, arm) for arm in args.arms]:
             job.result()
-    for arm, steps in summarize(results, args.control, budget)["success"].items():
-        print(f"  {arm:<26} " + "  ".join(f"{s}: {v['rate']:.2f}" for s, v in steps.items()))
+    for arm, steps in results.items():
+        print(f"  {arm:<26} " + "  ".join(f"{s}: {np.mean(v):.2f}" for s, v in steps.items()))
     print(f"Done in {time.perf_counter() - start:.0f} s.")
 
 
