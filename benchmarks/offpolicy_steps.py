@@ -176,13 +176,14 @@ def main() -> None:
     lock = threading.Lock()
 
     def write() -> None:
-        summary = summarize(results, args.control, budget)
+        done = {arm: results[arm] for arm in args.arms if arm in results}  # --arms' order, not the finishing one
+        summary = summarize(done, args.control, budget)
         same = None
-        if "sft_data" in results and str(budget) in results["sft_data"]:
+        if "sft_data" in done and str(budget) in done["sft_data"]:
             ckpt = checkpoints(cell.policy(f"sft_data_{tag(cell)}").parents[2])[budget]
             same = filecmp.cmp(ckpt / "model.safetensors", base.sft() / "model.safetensors", shallow=False)
         payload = {"settings": settings, "budget_checkpoint_is_the_sft_policy": same, "summary": summary,
-                   "sft_policy": sft, "per_episode": results}  # fmt: skip
+                   "sft_policy": sft, "per_episode": done}  # fmt: skip
         if args.json:
             write_json_atomic(args.json, payload)
         if args.plot:
@@ -197,7 +198,7 @@ def main() -> None:
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:
         for job in [pool.submit(one, arm) for arm in args.arms]:
             job.result()
-    for arm, steps in results.items():
+    for arm, steps in ((arm, results[arm]) for arm in args.arms):
         print(f"  {arm:<26} " + "  ".join(f"{s}: {np.mean(v):.2f}" for s, v in steps.items()))
     print(f"Done in {time.perf_counter() - start:.0f} s.")
 
