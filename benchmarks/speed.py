@@ -1,6 +1,6 @@
 """Speed of WCM training and inference, measured side by side in one run on this machine.
 
-    python benchmarks/speed.py [--quick] [--json PATH] [--compile] [--only chunked frozen vla latency paper gpu] [--profile] [--device cuda]
+    python benchmarks/speed.py [--quick] [--json PATH] [--compile] [--only chunked frozen vla latency paper loader gpu] [--profile] [--device cuda]
 
 1. Training windows per second, data loading included. A training window is K frames of
    history with a value target and a next-latent target (K+1 frames). Chunked samples
@@ -15,7 +15,11 @@
    `StreamingCritic.step` against their own parts timed alone in the same process; and the levers
    (channels-last, torch.compile, bf16 autocast) on the frame encoders' training step and on the
    streaming step. `--profile` prints where one training step and one inference step go.
-5. `gpu` (only when named, with `--device`, default cuda): the issue's full-size critic (`FULL`: a
+5. `loader`: samples/s of `LeRobotDataset.__getitem__` on a state-only MetaWorld buffer with the
+   off-policy benchmark's windows (ACT's action chunk of 10, a critic's K=3 frames), through
+   LeRobot 0.6.1's window query and through `compat.read_windows_directly` (the same tensors,
+   without `datasets.Column`'s feature copies), alternated in one process.
+6. `gpu` (only when named, with `--device`, default cuda): the issue's full-size critic (`FULL`: a
    ViT-B/16 tower per frame, the paper's trunk) streaming one frame per env at batch 1 and 64, fp32 and
    bf16 autocast, against the paper's 10 Hz control period.
 
@@ -125,6 +129,55 @@ def train_rate(
     phases["forward_rest"] = phases.pop("forward") - sum(phases[name] for name in hooked if name in phases)
     return {"windows_per_s": windows / elapsed, "s_per_step": elapsed / steps, "peak_mb": _peak_mb(),
             "windows_per_step": windows / steps, "phases": phases}  # fmt: skip
+
+
+def make_state_buffer(root: Path, episodes_per_kind: int) -> Path:
+    """A labelled state-only MetaWorld buffer like the off-policy benchmark's (its columns and fps)."""
+    from lerobot_wcm.data.datagen.metaworld import MetaWorldGenConfig, generate
+    from lerobot_wcm.data.dataset_io import DatasetSource
+    from lerobot_wcm.data.label_returns import LabelReturnsConfig, label_returns
+
+    cfg = MetaWorldGenConfig(output_dir=root / "raw", repo_id="bench/state", tasks=["push-v3"],
+                             episodes_per_kind=episodes_per_kind, obs_type="state", demo_noise=[1.0])  # fmt: skip
+    raw = generate(cfg)
+    return label_returns(LabelReturnsConfig(dataset=DatasetSource("bench/state", str(raw)), output_dir=root / "labelled"))
+
+
+def loader_rate(data: str, samples: int, reps: int) -> dict:
+    """`LeRobotDataset.__getitem__` samples/s with LeRobot's window query (`stock`) and ours
+    (`direct`), alternated `reps` times over the same shuffled indices, so both see the same load."""
+    import random
+
+    import torch
+    from lerobot.datasets import dataset_reader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.compat import read_windows_directly
+
+    read_windows_directly()
+    direct = dataset_reader.DatasetReader._query_hf_dataset
+    queries = {"stock": direct.__wrapped__, "direct": direct}
+    ds = LeRobotDataset("bench", root=data)
+    dt = 1 / ds.meta.fps
+    ds = LeRobotDataset("bench", root=data, delta_timestamps={"action": [i * dt for i in range(10)],
+                                                              "observation.state": [-2 * dt, -dt, 0.0]})  # fmt: skip
+    order = random.Random(0).sample(range(len(ds)), min(samples, len(ds)))
+    rates: dict[str, list[float]] = {name: [] for name in queries}
+    items: dict[str, dict] = {}
+    try:
+        for _ in range(reps):
+            for name, query in queries.items():
+                dataset_reader.DatasetReader._query_hf_dataset = query
+                start = time.perf_counter()
+                for i in order:
+                    ds[i]
+                rates[name].append(len(order) / (time.perf_counter() - start))
+                items[name] = ds[order[0]]
+    finally:
+        dataset_reader.DatasetReader._query_hf_dataset = direct
+    same = all(torch.equal(items["stock"][k], items["direct"][k]) for k in ("action", "observation.state"))
+    return {"stock_samples_per_s": statistics.median(rates["stock"]), "direct_samples_per_s": statistics.median(rates["direct"]),
+            "per_rep": rates, "samples": len(order), "frames": len(ds), "same_tensors": same, "peak_mb": _peak_mb()}  # fmt: skip
 
 
 def hook_timers(modules: dict) -> dict[str, float]:
@@ -403,7 +456,7 @@ def isolated(fn, *args) -> dict:
 
 
 # Measured unless --only names others; "gpu" (below) must be named.
-CPU_SECTIONS = ("chunked", "frozen", "vla", "latency", "paper")
+CPU_SECTIONS = ("chunked", "frozen", "vla", "latency", "paper", "loader")
 SECTIONS = (*CPU_SECTIONS, "gpu")
 # The issue's full-size critic, for a GPU: a trained ViT-B/16 tower per frame (through
 # `vision_encoder=hf`, projected to the trunk's width) and the paper's trunk, K=3, the CLIP text
@@ -576,6 +629,13 @@ def report(raw: dict, modes: list[str]) -> dict:
             ratio = raw[f"latency_streaming_b{n_envs}"]["s_per_step"] / raw[f"latency_single_frame_b{n_envs}"]["s_per_step"]
             naive = raw[f"latency_naive_b{n_envs}"]["s_per_step"] / raw[f"latency_streaming_b{n_envs}"]["s_per_step"]
             print(f"  batch {n_envs:>2}: streaming / single-frame {ratio:.2f}x (goal <= 1.3x); naive / streaming {naive:.2f}x")
+    if "loader" in raw:
+        r = raw["loader"]
+        ratios["loader_direct_vs_stock"] = r["direct_samples_per_s"] / r["stock_samples_per_s"]
+        print(f"\nLeRobotDataset samples/s, state-only buffer ({r['frames']} frames), action chunk 10 + K=3 frames, "
+              f"median of {len(r['per_rep']['stock'])} alternated passes over {r['samples']} samples")
+        print(f"  LeRobot 0.6.1 window query {r['stock_samples_per_s']:8.0f}   read_windows_directly {r['direct_samples_per_s']:8.0f}   "
+              f"{ratios['loader_direct_vs_stock']:.2f}x   same tensors: {r['same_tensors']}")
     return ratios
 
 
@@ -629,6 +689,10 @@ def main() -> None:
                     raw[f"latency_{mode}_b{n_envs}"] = isolated(latency, data, mode, n_envs, latency_steps, mode.endswith("compiled"))
         if "paper" in args.only:
             raw |= measure_paper(Path(tmp), args.quick, args.passes)
+        if "loader" in args.only:
+            print("State-only MetaWorld buffer: LeRobot's window query vs read_windows_directly ...", flush=True)
+            buffer = str(isolated(make_state_buffer, Path(tmp) / "state", 1 if args.quick else 3))
+            raw["loader"] = isolated(loader_rate, buffer, 200 if args.quick else 1000, 3 if args.quick else 5)
         if "gpu" in args.only:
             raw |= measure_gpu(Path(tmp), args.quick, args.device)
 

@@ -12,8 +12,15 @@
    whose base class accepts only `cfg`: overridden in `WCMRewardModel.push_model_to_hub`.
 4. On `--resume=true`, lerobot-train gives a reward model's processor factory no `dataset_stats`
    (only `dataset_meta`): `make_wcm_pre_post_processors` takes the stats from the metadata.
+5. Speed, not behaviour: `DatasetReader._query_hf_dataset` reads each delta-timestamp window (the
+   action chunk, WCM's K frames) through `hf_dataset[key]`, a `datasets.Column` whose constructor
+   deep-copies the dataset's features three times (datasets 4.x). On a state-only MetaWorld buffer
+   that was two thirds of a lerobot-train step. LeRobot's reader sets a custom (torch) transform, under
+   which the Column indexes `hf_dataset[indices][key]` anyway (datasets/arrow_dataset.py:
+   Column.__getitem__), so `read_windows_directly` queries that, LeRobot's own fallback, directly:
+   the same tensors, without the copies.
 
-`apply_workarounds()` applies 1 and 2; 3 and 4 live in the one function they fix. It runs at the plugin's two entry points, the discovery shim
+`apply_workarounds()` applies 1, 2 and 5; 3 and 4 live in the one function they fix. It runs at the plugin's two entry points, the discovery shim
 `lerobot_policy_wcm` (which every LeRobot command imports) and `lerobot_wcm.cli.main`, so no
 configuration module has an import-time side effect beyond registering its type.
 """
@@ -22,6 +29,8 @@ from __future__ import annotations
 
 import functools
 
+import torch
+from lerobot.datasets import dataset_reader
 from lerobot.processor import converters
 from lerobot.utils import sample_weighting
 
@@ -52,7 +61,29 @@ def register_awr_weighting() -> None:
     sample_weighting.make_sample_weighter = make_sample_weighter
 
 
+def read_windows_directly() -> None:
+    """Query delta-timestamp windows without building a `datasets.Column` (idempotent)."""
+    stock = dataset_reader.DatasetReader._query_hf_dataset
+    if getattr(stock, "_wcm_direct", False):
+        return
+
+    @functools.wraps(stock)
+    def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
+        if self.hf_dataset._format_type != "custom":  # not the reader's own transform: LeRobot's path
+            return stock(self, query_indices)
+        to_relative = self._absolute_to_relative_idx
+        return {
+            key: torch.stack(self.hf_dataset[q_idx if to_relative is None else [to_relative[i] for i in q_idx]][key])
+            for key, q_idx in query_indices.items()
+            if key not in self._meta.video_keys
+        }
+
+    _query_hf_dataset._wcm_direct = True
+    dataset_reader.DatasetReader._query_hf_dataset = _query_hf_dataset
+
+
 def apply_workarounds() -> None:
     """Apply every LeRobot 0.6.1 workaround (idempotent); called by each entry point."""
     keep_wcm_columns()
     register_awr_weighting()
+    read_windows_directly()

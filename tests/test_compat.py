@@ -110,3 +110,38 @@ def test_upstream_resume_still_drops_reward_model_stats_and_our_factory_restores
     expected = (state - torch.as_tensor(stats["mean"]).float()) / torch.as_tensor(stats["std"]).float()
     assert torch.allclose(resumed(batch)["observation.state"], expected, atol=1e-5)
     assert torch.allclose(fresh(batch)["observation.state"], expected, atol=1e-5)
+
+
+def test_window_queries_skip_the_column_copies_and_return_lerobots_tensors(labelled_dataset, labelled_meta, monkeypatch):
+    import datasets.arrow_dataset
+    from lerobot.datasets import dataset_reader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_wcm.compat import apply_workarounds
+
+    apply_workarounds()
+    dt = 1 / labelled_meta.fps
+    windows = {"action": [i * dt for i in range(4)], "observation.state": [-2 * dt, -dt, 0.0], "return": [0.0, dt]}
+    # Episodes 1 and 2 only: the reader then maps absolute frame indices to the filtered dataset's rows.
+    data = LeRobotDataset("local/toy_returns", root=labelled_dataset, episodes=[1, 2], delta_timestamps=windows)
+    reader = data.reader
+    stock = dataset_reader.DatasetReader._query_hf_dataset.__wrapped__
+    columns, init = [], datasets.arrow_dataset.Column.__init__
+
+    def counting_init(self, *args):
+        columns.append(args[-1])
+        init(self, *args)
+
+    monkeypatch.setattr(datasets.arrow_dataset.Column, "__init__", counting_init)
+    for idx in (0, 5, len(data) - 1):
+        item = reader.hf_dataset[idx]
+        query, _ = reader._get_query_indices(item["index"].item(), item["episode_index"].item())
+        ours = dataset_reader.DatasetReader._query_hf_dataset(reader, query)
+        assert not columns  # no datasets.Column built, so no feature deep copies
+        theirs = stock(reader, query)
+        assert columns  # upstream still reads through Column: if not, drop read_windows_directly
+        columns.clear()
+        assert ours.keys() == theirs.keys() == set(windows)
+        for key in windows:
+            assert ours[key].dtype == theirs[key].dtype and torch.equal(ours[key], theirs[key]), key
+        assert ours["action"].shape[0] == 4 and ours["observation.state"].shape[0] == 3
