@@ -17,8 +17,9 @@
    deep-copies the dataset's features three times (datasets 4.x). On a state-only MetaWorld buffer
    that was two thirds of a lerobot-train step. LeRobot's reader sets a custom (torch) transform, under
    which the Column indexes `hf_dataset[indices][key]` anyway (datasets/arrow_dataset.py:
-   Column.__getitem__), so `read_windows_directly` queries that, LeRobot's own fallback, directly:
-   the same tensors, without the copies.
+   Column.__getitem__). `read_windows_directly` reads the same rows of a single-column view of the
+   dataset (made once per column), so the transform converts that column alone: the same tensors,
+   without the copies or the other columns' conversion.
 
 `apply_workarounds()` applies 1, 2 and 5; 3 and 4 live in the one function they fix. It runs at the plugin's two entry points, the discovery shim
 `lerobot_policy_wcm` (which every LeRobot command imports) and `lerobot_wcm.cli.main`, so no
@@ -69,14 +70,24 @@ def read_windows_directly() -> None:
 
     @functools.wraps(stock)
     def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict:
-        if self.hf_dataset._format_type != "custom":  # not the reader's own transform: LeRobot's path
+        hf = self.hf_dataset
+        if hf._format_type != "custom":  # not the reader's own transform: LeRobot's path
             return stock(self, query_indices)
-        to_relative = self._absolute_to_relative_idx
-        return {
-            key: torch.stack(self.hf_dataset[q_idx if to_relative is None else [to_relative[i] for i in q_idx]][key])
-            for key, q_idx in query_indices.items()
-            if key not in self._meta.video_keys
-        }
+        # One single-column view per column, made on first use: the transform then converts the
+        # window's column alone, not every column of its rows (18 on a labelled buffer).
+        cached = getattr(self, "_wcm_column_views", None)
+        if cached is None or cached[0] is not hf:  # the reader loaded another hf_dataset
+            cached = self._wcm_column_views = (hf, {})
+        views, to_relative = cached[1], self._absolute_to_relative_idx
+        result = {}
+        for key, q_idx in query_indices.items():
+            if key in self._meta.video_keys:
+                continue
+            if key not in views:
+                views[key] = hf.select_columns([key])
+            rows = q_idx if to_relative is None else [to_relative[i] for i in q_idx]
+            result[key] = torch.stack(views[key][rows][key])
+        return result
 
     _query_hf_dataset._wcm_direct = True
     dataset_reader.DatasetReader._query_hf_dataset = _query_hf_dataset
