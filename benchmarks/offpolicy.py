@@ -722,7 +722,7 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
             ax.set_title(f"dev task: {label} along successes", fontsize=9)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # the pairs' long labels would clip the figure's edge
     plt.close(fig)
     return fig
 

@@ -700,3 +700,17 @@ def test_offpolicy_flags_left_at_their_defaults_keep_the_committed_jsons_setting
     assert offpolicy.config(default) == {k: v for k, v in committed.items() if k not in ("arms", "rounds", "tasks", "dev_task")}
     changed = offpolicy.config(Namespace(quick=False, seeds=[1], policy_steps=5000, init="sft"))
     assert changed == {**offpolicy.PRESETS[False], "seeds": [1], "policy_steps": 5000, "init": "sft"}
+
+
+def test_offpolicy_plot_png_holds_the_pairs_panel_labels(offpolicy, tmp_path):
+    import matplotlib.image
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    arms = offpolicy.DEFAULT_ARMS  # every pair of the grid: long names squeeze the pairs' axes
+    results = {"a": {"0": {"1": {arm: [i % 3 == j % 3 for i in range(10)] for j, arm in enumerate(arms)}}}}
+    fig = offpolicy.plot(offpolicy.report(results, arms), {}, tmp_path / "p.png", offpolicy.ranking(results, n_boot=50))
+    tight = fig.get_tightbbox(FigureCanvasAgg(fig).get_renderer())  # inches: every label and tick drawn
+    height, width = matplotlib.image.imread(tmp_path / "p.png").shape[:2]
+    pad = 2 * matplotlib.rcParams["savefig.pad_inches"]  # dpi 120: cropped to what is drawn, plus the pad
+    assert abs(width - (tight.width + pad) * 120) <= 2 and abs(height - (tight.height + pad) * 120) <= 2
+    assert tight.x1 > fig.get_figwidth()  # the pairs' labels do reach past the figure's edge, so a plain save clips
