@@ -701,6 +701,8 @@ def plot(table: dict, phases: dict, path: Path, ranks: dict | None = None):
         for j, r in enumerate(rounds):
             rows = table[r].get(task, {})
             present = [a for a in names if a in rows]
+            if not present:  # another task's round: no empty bars, no legend entry
+                continue
             x = np.array([names.index(a) for a in present]) + step * j
             mean = np.array([rows[a]["success_mean"] for a in present])
             lo = mean - np.array([rows[a]["wilson95"][0] for a in present])

@@ -533,6 +533,11 @@ def test_offpolicy_plot_labels_every_arm_when_a_round_lacks_some(offpolicy, tmp_
     # A fresh run writes its plot after a cell's round 0 too, when the SFT policy is all there is.
     fig = offpolicy.plot(offpolicy.report({"a": {"0": {"0": {"sft": [True]}}}}, ["sft", "bc"]), {}, tmp_path / "p.png")
     assert [line.get_ydata()[0] for line in fig.axes[0].lines] == [1.0] and not fig.axes[0].containers
+    # A task whose rounds 1+ have not run yet, beside one whose have: its panel has the SFT level only.
+    results["b"] = {"0": {"0": {"sft": [False, True]}}}
+    fig = offpolicy.plot(offpolicy.report(results, ["sft", "bc", "recap_wcm"]), {}, tmp_path / "p.png")
+    assert len([c for c in fig.axes[0].containers if hasattr(c, "patches")]) == 3 and not fig.axes[1].containers
+    assert [t.get_text() for t in fig.axes[1].get_legend().get_texts()] == ["SFT policy (round 0)"]
 
 
 def write_advantages(root, adv, frame_index=None, column="advantage"):
