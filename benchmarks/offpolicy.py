@@ -348,8 +348,12 @@ def run_round(cell: Cell, arms: list[str], r: int, choice: dict, jobs: int = 1) 
         return recorded
     if r == 1:  # AWR and RECAP of one critic share its advantages: label them once, before the arms fork
         returns = cell.returns(cell.buffer())
-        for name in critic_names(missing):
-            cell.advantages(cell.critic(name, returns), returns, choice["estimator"], choice["normalize"])
+
+        def label(name: str) -> Path:  # each critic writes only its own folders
+            return cell.advantages(cell.critic(name, returns), returns, choice["estimator"], choice["normalize"])
+
+        with ThreadPoolExecutor(max(jobs, 1)) as pool:
+            list(pool.map(label, critic_names(missing)))
 
     def one(arm: str) -> list[bool]:
         buffer = cell.buffer() if r <= 1 else cell.root / "data" / f"round{r - 1}_{arm}"

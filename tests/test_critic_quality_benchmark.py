@@ -290,7 +290,11 @@ def fake_cell(offpolicy):
         def critic(self, name, returns):
             return Path(f"critic_{name}_on_{returns.name}")
 
+        side_by_side: ClassVar[threading.Barrier | None] = None  # set: the labellings must run together
+
         def advantages(self, critic, returns, estimator, normalize):
+            if self.side_by_side:
+                self.side_by_side.wait()
             with lock:
                 self.calls.append(("adv", critic.name, estimator))
 
@@ -308,10 +312,12 @@ def fake_cell(offpolicy):
 def test_offpolicy_round_runs_arms_side_by_side_after_labelling_shared_advantages_once(offpolicy, fake_cell, tmp_path):
     calls = fake_cell.calls
     arms = ["bc", "awr_wcm", "recap_wcm", "awr_single_frame"]
+    fake_cell.side_by_side = threading.Barrier(2, timeout=10)  # the two critics train and label together
     out = offpolicy.run_round(fake_cell("t", 0, {}, tmp_path), arms, 1, {"estimator": "mc", "normalize": "per_task"}, jobs=3)
+    fake_cell.side_by_side = None
     assert list(out) == arms and out["awr_wcm"] == [True, True] and out["bc"] == [False, True]
     # One labelling per critic, all before any arm trains (AWR and RECAP of WCM share it).
-    assert calls[:2] == [("adv", "critic_wcm_on_round0", "mc"), ("adv", "critic_single_frame_on_round0", "mc")]
+    assert sorted(calls[:2]) == [("adv", "critic_single_frame_on_round0", "mc"), ("adv", "critic_wcm_on_round0", "mc")]
     assert sorted(c[1] for c in calls[2:]) == sorted(arms) and all(c[0] == "arm" for c in calls[2:])
     assert json.loads((tmp_path / "result_r1.json").read_text()) == out
     calls.clear()
