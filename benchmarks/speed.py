@@ -150,6 +150,7 @@ def loader_rate(data: str, samples: int, reps: int) -> dict:
 
     import torch
     from lerobot.datasets import dataset_reader
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_wcm.compat import read_windows_directly
@@ -157,8 +158,7 @@ def loader_rate(data: str, samples: int, reps: int) -> dict:
     read_windows_directly()
     direct = dataset_reader.DatasetReader._query_hf_dataset
     queries = {"stock": direct.__wrapped__, "direct": direct}
-    ds = LeRobotDataset("bench", root=data)
-    dt = 1 / ds.meta.fps
+    dt = 1 / LeRobotDatasetMetadata("bench", root=data).fps
     ds = LeRobotDataset("bench", root=data, delta_timestamps={"action": [i * dt for i in range(10)],
                                                               "observation.state": [-2 * dt, -dt, 0.0]})  # fmt: skip
     order = random.Random(0).sample(range(len(ds)), min(samples, len(ds)))
